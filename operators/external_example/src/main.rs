@@ -1,0 +1,63 @@
+//! An operator in its own crate, run by a graph as an external executable.
+//!
+//! `dexflow-example-scale-pose` scales the position of every pose it receives about an origin,
+//! keeping the orientation: the smallest useful retargeting step (human wrist motion scaled onto a
+//! larger or smaller robot workspace). See `graphs/custom_operator.yaml` for the graph that runs it
+//! and README "Writing your own operator".
+
+use dexflow_runtime::operator::*;
+use dexflow_schemas::Pose;
+
+/// Configuration, written under `config:` in the graph.
+#[derive(Debug, serde::Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+struct ScaleConfig {
+    /// Scale factor applied to the position relative to `origin_m`.
+    scale: f64,
+    /// Centre of the scaling, metres.
+    #[serde(default)]
+    origin_m: [f64; 3],
+}
+
+#[derive(Debug)]
+struct ScalePose {
+    input: QueuedInput<Pose>,
+    output: Output<Pose>,
+    scale: f64,
+    origin: [f64; 3],
+}
+
+impl Operator for ScalePose {
+    const KIND: &'static str = "example.scale_pose";
+    type Config = ScaleConfig;
+    type State = ();
+
+    fn new(c: ScaleConfig, ports: &mut PortDecl) -> Result<Self, InitError> {
+        if !(c.scale.is_finite() && c.scale > 0.0) {
+            return Err(InitError::config("scale", "must be a finite number > 0"));
+        }
+        if c.origin_m.iter().any(|v| !v.is_finite()) {
+            return Err(InitError::config("origin_m", "must be three finite numbers"));
+        }
+        Ok(Self { input: ports.queued_input("pose"), output: ports.output("pose"), scale: c.scale, origin: c.origin_m })
+    }
+
+    fn step(&mut self, ctx: &mut Ctx<'_>) -> Result<Step, StepError> {
+        let mut result = Ok(());
+        let (out, scale, origin) = (&self.output, self.scale, self.origin);
+        ctx.for_each(&self.input, |p| {
+            let mut q = *p;
+            for i in 0..3 {
+                q.position[i] = origin[i] + scale * (p.position[i] - origin[i]);
+            }
+            if result.is_ok() {
+                result = ctx.send(out, &q);
+            }
+        });
+        result.map(|()| Step::Continue)
+    }
+}
+
+fn main() {
+    dexflow_runtime::node_main::node_main::<ScalePose>()
+}

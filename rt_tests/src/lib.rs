@@ -1,0 +1,194 @@
+//! Helpers for tests that run graphs as real processes: find the binaries, run `dexflow` in an
+//! iceoryx2 domain of its own, wait with timeouts, and look at /dev/shm afterwards.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+/// The workspace root.
+pub fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("rt_tests is in the workspace").to_path_buf()
+}
+
+/// The directory cargo puts binaries in for this test build (`target/debug`).
+pub fn bin_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    exe.parent().and_then(Path::parent).expect("target/<profile>/deps/<test>").to_path_buf()
+}
+
+/// A workspace binary, built first if needed (`cargo test` builds only the tested package's).
+pub fn binary(package: &str, bin: &str) -> PathBuf {
+    let path = bin_dir().join(bin);
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    // Always ask cargo: it is a no-op when fresh and rebuilds a stale binary.
+    let status = Command::new(cargo)
+        .args(["build", "--quiet", "-p", package, "--bin", bin])
+        .current_dir(workspace())
+        .status()
+        .expect("run cargo build");
+    assert!(status.success(), "cargo build -p {package} --bin {bin} failed");
+    assert!(path.exists(), "{} missing after the build", path.display());
+    path
+}
+
+/// The `dexflow` binary.
+pub fn dexflow() -> PathBuf {
+    binary("dexflow", "dexflow")
+}
+
+/// A unique iceoryx2 prefix for one test.
+pub fn prefix(test: &str) -> String {
+    format!("dft{}{}_", std::process::id(), test.replace(['-', ' '], ""))
+}
+
+/// `dexflow ARGS` in the test's iceoryx2 domain, waited for at most `timeout`.
+pub fn dexflow_cmd(prefix: &str, args: &[&str], timeout: Duration) -> Output {
+    let child = Command::new(dexflow())
+        .args(args)
+        .current_dir(workspace())
+        .env("DEXFLOW_IOX_PREFIX", prefix)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start dexflow");
+    wait_output(child, timeout)
+}
+
+/// Waits for a child's output, killing it after `timeout`.
+pub fn wait_output(mut child: Child, timeout: Duration) -> Output {
+    let start = Instant::now();
+    loop {
+        if child.try_wait().expect("try_wait").is_some() {
+            return child.wait_with_output().expect("collect output");
+        }
+        if start.elapsed() > timeout {
+            let _ = child.kill();
+            let out = child.wait_with_output().expect("collect output");
+            panic!(
+                "command did not finish within {timeout:?}\nstdout:\n{}\nstderr:\n{}",
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// A running `dexflow run`, stopped (SIGINT) and reaped when dropped.
+#[derive(Debug)]
+pub struct Running {
+    /// The child.
+    pub child: Option<Child>,
+    /// Its iceoryx2 prefix.
+    pub prefix: String,
+}
+
+impl Running {
+    /// Starts `dexflow run GRAPH EXTRA...`.
+    pub fn start(prefix: &str, graph: &str, extra: &[&str]) -> Self {
+        let child = Command::new(dexflow())
+            .arg("run")
+            .arg(graph)
+            .args(extra)
+            .current_dir(workspace())
+            .env("DEXFLOW_IOX_PREFIX", prefix)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start dexflow run");
+        Self { child: Some(child), prefix: prefix.to_owned() }
+    }
+
+    /// Sends SIGINT and collects the output (at most `timeout`).
+    pub fn interrupt(mut self, timeout: Duration) -> Output {
+        let child = self.child.take().expect("running");
+        // SAFETY: signalling our own child.
+        unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
+        wait_output(child, timeout)
+    }
+
+    /// Waits for it to end by itself (at most `timeout`).
+    pub fn wait(mut self, timeout: Duration) -> Output {
+        wait_output(self.child.take().expect("running"), timeout)
+    }
+}
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            // SAFETY: signalling our own child.
+            unsafe { libc::kill(c.id() as libc::pid_t, libc::SIGINT) };
+            let start = Instant::now();
+            while start.elapsed() < Duration::from_secs(5) {
+                if let Ok(Some(_)) = c.try_wait() {
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// Polls `f` every 50 ms until it returns `Some`, at most `timeout`.
+pub fn wait_for<T>(timeout: Duration, what: &str, mut f: impl FnMut() -> Option<T>) -> T {
+    let start = Instant::now();
+    loop {
+        if let Some(v) = f() {
+            return v;
+        }
+        assert!(start.elapsed() < timeout, "timed out after {timeout:?} waiting for {what}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// Files in /dev/shm (and iceoryx2's /tmp/iceoryx2 tree) that belong to an iceoryx2 prefix.
+pub fn leftovers(prefix: &str) -> Vec<String> {
+    let mut found = Vec::new();
+    for dir in ["/dev/shm", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"] {
+        if let Ok(rd) = std::fs::read_dir(dir) {
+            for e in rd.flatten() {
+                let name = e.file_name().to_string_lossy().to_string();
+                if name.starts_with(prefix) {
+                    found.push(format!("{dir}/{name}"));
+                }
+            }
+        }
+    }
+    found
+}
+
+/// One row of `dexflow ps`: (node, pid, state, restarts).
+pub fn ps(prefix: &str, graph: &str) -> Option<Vec<(String, u32, String, u32)>> {
+    let out = dexflow_cmd(prefix, &["ps", "--graph", graph], Duration::from_secs(10));
+    if !out.status.success() {
+        return None;
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    Some(
+        text.lines()
+            .skip(1)
+            .filter_map(|l| {
+                let f: Vec<&str> = l.split_whitespace().collect();
+                (f.len() >= 7).then(|| (f[1].to_owned(), f[3].parse().unwrap_or(0), f[4].to_owned(), f[5].parse().unwrap_or(0)))
+            })
+            .collect(),
+    )
+}
+
+/// Writes a graph file for a test into a temporary directory and returns its path.
+pub fn graph_file(name: &str, text: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("dexflow-tests-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let p = dir.join(format!("{name}.yaml"));
+    std::fs::write(&p, text).expect("write graph");
+    p
+}
+
+/// Stdout and stderr of an output as text.
+pub fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}

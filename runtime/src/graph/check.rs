@@ -1,0 +1,690 @@
+//! Semantic checks of a loaded graph against the operator catalog: names, operators and their
+//! configs, ports and edges, message types, trigger cycles, rates and deadlines, RT settings and
+//! hosts. Every error is reported, each at the position it concerns.
+
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::path::{Path, PathBuf};
+
+use super::diagnostic::{Diagnostic, backticked, closest, sort_diagnostics};
+use super::load::{LoadedGraph, load_file, path_text};
+use super::spec::{GraphFile, InputSpec, NodeSpec};
+use crate::catalog::{Catalog, ConfigError, OperatorDescription, PathSegment, describe_external};
+
+/// Highest `rate_hz` accepted.
+pub const MAX_RATE_HZ: f64 = 10_000.0;
+/// Largest input `queue` accepted.
+pub const MAX_QUEUE: usize = 1024;
+
+/// A graph that passed every check, with each node's ports and placement resolved.
+#[derive(Debug, Clone)]
+pub struct CheckedGraph {
+    /// The graph file.
+    pub file: PathBuf,
+    /// The typed graph.
+    pub spec: GraphFile,
+    /// Every node, by id.
+    pub nodes: BTreeMap<String, CheckedNode>,
+}
+
+/// One node of a checked graph.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CheckedNode {
+    /// The ports the operator declares for this node's config.
+    pub description: OperatorDescription,
+    /// For `exe:` nodes, the resolved absolute path of the executable.
+    pub exe: Option<PathBuf>,
+    /// The host the node runs on (`local` when the graph declares no hosts).
+    pub host: String,
+}
+
+/// The host of a graph without a `hosts:` section.
+pub const LOCAL_HOST: &str = "local";
+
+/// [`load_file`] followed by [`check`].
+pub fn check_file(path: &Path, catalog: &dyn Catalog) -> Result<CheckedGraph, Vec<Diagnostic>> {
+    check(&load_file(path)?, catalog)
+}
+
+/// Checks a loaded graph; every problem found is returned, sorted by position.
+///
+/// ```
+/// use dexflow_runtime::catalog::{Catalog, ConfigError, OperatorDescription, PortInfo};
+/// use dexflow_runtime::graph::{check, load_str};
+///
+/// struct Tick;
+/// impl Catalog for Tick {
+///     fn kinds(&self) -> Vec<&'static str> { vec!["tick"] }
+///     fn describe(&self, kind: &str, _: &serde_json::Value) -> Option<Result<OperatorDescription, ConfigError>> {
+///         let out = PortInfo { name: "t".into(), type_name: "T".into(), required: false, max_slice_len: None };
+///         (kind == "tick").then(|| Ok(OperatorDescription { outputs: vec![out], ..Default::default() }))
+///     }
+///     fn config_schema(&self, _: &str) -> Option<serde_json::Value> { None }
+/// }
+///
+/// let g = load_str("g.yaml".as_ref(), "graph: g\nnodes:\n  a: { operator: tock, rate_hz: 5 }\n").unwrap();
+/// let errors = check(&g, &Tick).unwrap_err();
+/// assert_eq!(errors[0].to_string(), "g.yaml:3:18: error: unknown operator kind `tock`\n  help: did you mean `tick`? known kinds: `tick`");
+/// ```
+pub fn check(graph: &LoadedGraph, catalog: &dyn Catalog) -> Result<CheckedGraph, Vec<Diagnostic>> {
+    let mut c = Checker { graph, diags: Vec::new() };
+    let spec = &graph.spec;
+
+    if !valid_name(&spec.graph) {
+        c.error(c.at(&[key("graph")]), format!("invalid graph name `{}`", spec.graph), NAME_HELP);
+    }
+    let hosts = c.hosts();
+    let mut described: BTreeMap<&str, OperatorDescription> = BTreeMap::new();
+    let mut exes: BTreeMap<&str, PathBuf> = BTreeMap::new();
+    for (id, node) in &spec.nodes {
+        if !valid_name(id) {
+            c.error(c.key_at(&node_path(id, &[])), format!("invalid node id `{id}`"), NAME_HELP);
+        }
+        c.timing(id, node);
+        if let Some((description, exe)) = c.operator(id, node, catalog) {
+            described.insert(id, description);
+            if let Some(exe) = exe {
+                exes.insert(id, exe);
+            }
+        }
+    }
+    c.edges(&described);
+    c.cycles();
+
+    if !c.diags.is_empty() {
+        sort_diagnostics(&mut c.diags);
+        return Err(c.diags);
+    }
+    let nodes = spec
+        .nodes
+        .keys()
+        .map(|id| {
+            let node = CheckedNode {
+                description: described.remove(id.as_str()).unwrap_or_default(),
+                exe: exes.remove(id.as_str()),
+                host: hosts.get(id.as_str()).cloned().unwrap_or_else(|| LOCAL_HOST.to_owned()),
+            };
+            (id.clone(), node)
+        })
+        .collect();
+    Ok(CheckedGraph { file: graph.file.clone(), spec: spec.clone(), nodes })
+}
+
+const NAME_HELP: &str =
+    "use ASCII letters, digits, `_` and `-`, not starting with `_` (it becomes part of iceoryx2 service names)";
+
+/// Whether `name` may be part of a service name.
+fn valid_name(name: &str) -> bool {
+    !name.is_empty()
+        && !name.starts_with('_')
+        && name.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+}
+
+fn key(k: &str) -> PathSegment {
+    PathSegment::Key(k.to_owned())
+}
+
+fn node_path(id: &str, rest: &[&str]) -> Vec<PathSegment> {
+    let mut p = vec![key("nodes"), key(id)];
+    p.extend(rest.iter().map(|k| key(k)));
+    p
+}
+
+/// `16.667` for 1000/60: short, without trailing zeros.
+fn ms(v: f64) -> String {
+    let s = format!("{v:.3}");
+    let s = s.trim_end_matches('0').trim_end_matches('.');
+    s.to_owned()
+}
+
+struct Checker<'g> {
+    graph: &'g LoadedGraph,
+    diags: Vec<Diagnostic>,
+}
+
+impl<'g> Checker<'g> {
+    fn at(&self, path: &[PathSegment]) -> (usize, usize) {
+        self.graph.position(path)
+    }
+
+    fn key_at(&self, path: &[PathSegment]) -> (usize, usize) {
+        self.graph.key_position(path)
+    }
+
+    fn error(&mut self, at: (usize, usize), message: String, help: impl Into<String>) {
+        self.diags.push(self.graph.diagnostic(at, message).with_help(help));
+    }
+
+    /// Resolves each node's host; reports nodes placed on hosts that do not exist.
+    fn hosts(&mut self) -> BTreeMap<&'g str, String> {
+        let spec = &self.graph.spec;
+        let declared: Vec<&str> = spec.hosts.keys().map(String::as_str).collect();
+        let mut placed = BTreeMap::new();
+        for (id, node) in &spec.nodes {
+            let host_path = node_path(id, &["host"]);
+            let host = match (&node.host, declared.as_slice()) {
+                (None, []) => LOCAL_HOST.to_owned(),
+                (None, [only]) => (*only).to_owned(),
+                (None, _) => {
+                    self.error(
+                        self.key_at(&node_path(id, &[])),
+                        format!("node `{id}` has no `host`, and the graph has several"),
+                        format!("add `host:` with one of {}", backticked(&declared)),
+                    );
+                    continue;
+                }
+                (Some(h), []) if h == LOCAL_HOST => h.clone(),
+                (Some(h), []) => {
+                    self.error(
+                        self.at(&host_path),
+                        format!("host `{h}` is not declared"),
+                        format!("declare it under `hosts:` (`hosts: {{ {h}: {{}} }}`), or remove `host:` to run on `{LOCAL_HOST}`"),
+                    );
+                    continue;
+                }
+                (Some(h), _) if declared.contains(&h.as_str()) => h.clone(),
+                (Some(h), _) => {
+                    let guess = closest(h, declared.iter().copied()).map(|c| format!("did you mean `{c}`? ")).unwrap_or_default();
+                    self.error(
+                        self.at(&host_path),
+                        format!("unknown host `{h}`"),
+                        format!("{guess}hosts of this graph: {}", backticked(&declared)),
+                    );
+                    continue;
+                }
+            };
+            placed.insert(id.as_str(), host);
+        }
+        placed
+    }
+
+    /// Rates, deadlines, RT priority, ready timeout and queue sizes.
+    fn timing(&mut self, id: &str, node: &NodeSpec) {
+        if let Some(r) = node.rate_hz {
+            if !(r.is_finite() && r > 0.0 && r <= MAX_RATE_HZ) {
+                self.error(
+                    self.at(&node_path(id, &["rate_hz"])),
+                    format!("impossible rate_hz {r} for node `{id}`"),
+                    format!("use a finite rate above 0 and at most {MAX_RATE_HZ} Hz"),
+                );
+            }
+        }
+        if let Some(d) = node.deadline_ms {
+            if !(d.is_finite() && d > 0.0) {
+                self.error(
+                    self.at(&node_path(id, &["deadline_ms"])),
+                    format!("impossible deadline_ms {d} for node `{id}`"),
+                    "use a finite number of milliseconds above 0",
+                );
+            }
+        }
+        if let Some(p) = node.rt.priority {
+            if !(1..=99).contains(&p) {
+                self.error(
+                    self.at(&node_path(id, &["rt", "priority"])),
+                    format!("rt.priority {p} of node `{id}` is out of range"),
+                    "use a SCHED_FIFO priority from 1 to 99",
+                );
+            }
+        }
+        if let Some(t) = node.ready_timeout_s {
+            if !(t.is_finite() && t > 0.0) {
+                self.error(
+                    self.at(&node_path(id, &["ready_timeout_s"])),
+                    format!("impossible ready_timeout_s {t} for node `{id}`"),
+                    "use a finite number of seconds above 0",
+                );
+            }
+        }
+        for (name, input) in &node.inputs {
+            if let Some(d) = input.deadline_ms {
+                if !(d.is_finite() && d > 0.0) {
+                    self.error(
+                        self.at(&node_path(id, &["inputs", name, "deadline_ms"])),
+                        format!("impossible deadline_ms {d} for input `{name}` of `{id}`"),
+                        "use a finite number of milliseconds above 0",
+                    );
+                }
+            }
+            if let Some(q) = input.queue {
+                if !(1..=MAX_QUEUE).contains(&q) {
+                    self.error(
+                        self.at(&node_path(id, &["inputs", name, "queue"])),
+                        format!("queue {q} of input `{name}` of `{id}` is out of range"),
+                        format!("use a queue of 1 to {MAX_QUEUE} samples"),
+                    );
+                }
+            }
+        }
+        if node.rate_hz.is_none() && !node.inputs.values().any(|i| i.trigger) {
+            self.error(
+                self.key_at(&node_path(id, &[])),
+                format!("node `{id}` never steps: it has no `rate_hz` and no input that triggers it"),
+                "add `rate_hz`, or connect an input with `trigger: true` (the default)",
+            );
+        }
+    }
+
+    /// `operator` / `exe`: which one, whether it exists, and the ports its config declares.
+    fn operator(
+        &mut self,
+        id: &str,
+        node: &NodeSpec,
+        catalog: &dyn Catalog,
+    ) -> Option<(OperatorDescription, Option<PathBuf>)> {
+        let kinds = catalog.kinds();
+        let answer = match (&node.operator, &node.exe) {
+            (Some(_), Some(_)) => {
+                self.error(
+                    self.key_at(&node_path(id, &["exe"])),
+                    format!("node `{id}` has both `operator` and `exe`"),
+                    "keep one: `operator` names a built-in kind, `exe` an operator executable",
+                );
+                return None;
+            }
+            (None, None) => {
+                self.error(
+                    self.key_at(&node_path(id, &[])),
+                    format!("node `{id}` has neither `operator` nor `exe`"),
+                    format!("add `operator:` with one of {}, or `exe:` with an operator executable", backticked(&kinds)),
+                );
+                return None;
+            }
+            (Some(kind), None) => match catalog.describe(kind, &node.config) {
+                Some(answer) => (answer, None),
+                None => {
+                    let guess = closest(kind, kinds.iter().copied()).map(|c| format!("did you mean `{c}`? ")).unwrap_or_default();
+                    self.error(
+                        self.at(&node_path(id, &["operator"])),
+                        format!("unknown operator kind `{kind}`"),
+                        format!("{guess}known kinds: {}", backticked(&kinds)),
+                    );
+                    return None;
+                }
+            },
+            (None, Some(exe)) => {
+                let at = self.at(&node_path(id, &["exe"]));
+                let path = match resolve_exe(exe, &self.graph.file) {
+                    Ok(p) => p,
+                    Err(why) => {
+                        self.error(at, format!("operator executable `{exe}` not found"), why);
+                        return None;
+                    }
+                };
+                match describe_external(&path, &node.config) {
+                    Ok(answer) => (answer, Some(path)),
+                    Err(why) => {
+                        self.error(at, why, "build it with `dexflow_runtime::node_main`, or name another executable");
+                        return None;
+                    }
+                }
+            }
+        };
+        match answer {
+            (Ok(description), exe) => Some((description, exe)),
+            (Err(e), _) => {
+                let what = node.operator.as_deref().or(node.exe.as_deref()).unwrap_or_default();
+                self.config_error(id, what, &e);
+                None
+            }
+        }
+    }
+
+    fn config_error(&mut self, id: &str, what: &str, e: &ConfigError) {
+        let mut path = node_path(id, &["config"]);
+        path.extend(e.path.iter().cloned());
+        // An unknown field is best shown at its key, whether the path ends at the key or at the
+        // map that holds it.
+        let mut at = self.at(&path);
+        if let Some(field) = e.message.strip_prefix("unknown field `").and_then(|r| r.split('`').next()) {
+            if path.last() == Some(&PathSegment::Key(field.to_owned())) {
+                at = self.key_at(&path);
+            } else {
+                let mut inner = path.clone();
+                inner.push(key(field));
+                if self.graph.document().get(&inner).is_some() {
+                    at = self.key_at(&inner);
+                }
+            }
+        }
+        let (message, help) = match e.message.split_once(", expected ") {
+            Some((m, exp)) => (m.to_owned(), Some(format!("expected {exp}"))),
+            None => (e.message.clone(), None),
+        };
+        let field = if e.path.is_empty() { String::new() } else { format!(" at `config.{}`", path_text(&e.path)) };
+        let d = self.graph.diagnostic(at, format!("invalid config for `{what}`{field}: {message}"));
+        let help = help.unwrap_or_else(|| format!("see the config schema of `{what}` in schemas/graph.schema.json"));
+        self.diags.push(d.with_help(help));
+    }
+
+    /// Inputs against the declared ports, `from` against the producers, types and deadlines.
+    fn edges(&mut self, described: &BTreeMap<&str, OperatorDescription>) {
+        let spec = &self.graph.spec;
+        for (id, node) in &spec.nodes {
+            let mine = described.get(id.as_str());
+            for (name, input) in &node.inputs {
+                let input_path = node_path(id, &["inputs", name]);
+                let port = match mine {
+                    Some(d) => match d.input(name) {
+                        Some(p) => Some(p),
+                        None => {
+                            let names: Vec<&str> = d.inputs.iter().map(|p| p.name.as_str()).collect();
+                            let guess = closest(name, names.iter().copied()).map(|c| format!("did you mean `{c}`? ")).unwrap_or_default();
+                            let declared = if names.is_empty() {
+                                format!("`{}` declares no inputs", kind_of(node))
+                            } else {
+                                format!("inputs of `{}`: {}", kind_of(node), backticked(&names))
+                            };
+                            self.error(
+                                self.key_at(&input_path),
+                                format!("node `{id}` has no input `{name}`"),
+                                format!("{guess}{declared}"),
+                            );
+                            None
+                        }
+                    },
+                    None => None,
+                };
+                self.edge(id, name, input, port.map(|p| p.type_name.as_str()), described);
+            }
+            if let Some(d) = mine {
+                for p in d.inputs.iter().filter(|p| p.required && !node.inputs.contains_key(&p.name)) {
+                    let candidates: Vec<String> = described
+                        .iter()
+                        .flat_map(|(n, d)| d.outputs.iter().map(move |o| (n, o)))
+                        .filter(|(n, o)| o.type_name == p.type_name && **n != id.as_str())
+                        .map(|(n, o)| format!("{n}/{}", o.name))
+                        .collect();
+                    let example = candidates.first().map_or("<node>/<output>", String::as_str);
+                    let from = if candidates.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" (outputs of that type: {})", backticked(&candidates))
+                    };
+                    self.error(
+                        self.at(&node_path(id, &["inputs"])),
+                        format!("required input `{}` of node `{id}` is not connected", p.name),
+                        format!("add `{}: {example}` under `inputs:`; it takes `{}`{from}", p.name, p.type_name),
+                    );
+                }
+            }
+        }
+    }
+
+    fn edge(
+        &mut self,
+        id: &str,
+        name: &str,
+        input: &InputSpec,
+        wants: Option<&str>,
+        described: &BTreeMap<&str, OperatorDescription>,
+    ) {
+        let spec = &self.graph.spec;
+        let from_at = self.at(&node_path(id, &["inputs", name, "from"]));
+        let Some((src, out)) = input.source() else {
+            self.error(
+                from_at,
+                format!("input `{name}` of `{id}`: `{}` is not of the form `node/output`", input.from),
+                "write the producing node's id and output, e.g. `camera/rgbd`",
+            );
+            return;
+        };
+        let Some(producer) = spec.nodes.get(src) else {
+            let ids: Vec<&str> = spec.nodes.keys().map(String::as_str).collect();
+            let guess = closest(src, ids.iter().copied()).map(|c| format!("did you mean `{c}`? ")).unwrap_or_default();
+            self.error(
+                from_at,
+                format!("input `{name}` of `{id}` comes from unknown node `{src}`"),
+                format!("{guess}nodes of this graph: {}", backticked(&ids)),
+            );
+            return;
+        };
+        if let Some(d) = described.get(src) {
+            match d.output(out) {
+                None => {
+                    let names: Vec<&str> = d.outputs.iter().map(|p| p.name.as_str()).collect();
+                    let guess = closest(out, names.iter().copied()).map(|c| format!("did you mean `{c}`? ")).unwrap_or_default();
+                    let declared = if names.is_empty() {
+                        format!("`{src}` has no outputs")
+                    } else {
+                        format!("outputs of `{src}`: {}", backticked(&names))
+                    };
+                    self.error(from_at, format!("node `{src}` has no output `{out}`"), format!("{guess}{declared}"));
+                }
+                Some(o) => {
+                    if let Some(wants) = wants.filter(|w| *w != o.type_name) {
+                        self.error(
+                            from_at,
+                            format!(
+                                "message type mismatch: input `{name}` of `{id}` takes `{wants}`, but `{src}/{out}` publishes `{}`",
+                                o.type_name
+                            ),
+                            format!("connect an output of type `{wants}`"),
+                        );
+                    }
+                }
+            }
+        }
+        if let (Some(deadline), Some(rate)) = (input.deadline_ms, producer.rate_hz) {
+            let period = 1000.0 / rate;
+            if deadline.is_finite() && deadline > 0.0 && rate.is_finite() && rate > 0.0 && deadline < period {
+                self.error(
+                    self.at(&node_path(id, &["inputs", name, "deadline_ms"])),
+                    format!(
+                        "input `{name}` of `{id}` has deadline_ms {} but `{src}` publishes every {} ms ({} Hz): every sample would be late",
+                        ms(deadline),
+                        ms(period),
+                        ms(rate)
+                    ),
+                    format!("use deadline_ms of at least {}, or raise `rate_hz` of `{src}`", ms(period)),
+                );
+            }
+        }
+    }
+
+    /// Cycles of triggering edges into input-triggered nodes: they would wake each other forever
+    /// (or wait for each other forever) with nothing to pace them.
+    fn cycles(&mut self) {
+        let spec = &self.graph.spec;
+        let ids: Vec<&str> = spec.nodes.keys().map(String::as_str).collect();
+        let index = |n: &str| ids.binary_search(&n).ok();
+        // succ[u] = (v, input of v) for each triggering edge u -> v.
+        let mut succ: Vec<Vec<(usize, &str)>> = vec![Vec::new(); ids.len()];
+        for (v, node) in spec.nodes.values().enumerate() {
+            if node.rate_hz.is_some() {
+                continue;
+            }
+            for (name, input) in &node.inputs {
+                if let Some(u) = input.trigger.then(|| input.source()).flatten().and_then(|(src, _)| index(src)) {
+                    succ[u].push((v, name.as_str()));
+                }
+            }
+        }
+        for component in strongly_connected(&succ) {
+            let start = component[0];
+            let Some(cycle) = shortest_cycle(start, &component, &succ) else { continue };
+            // cycle = [start, ..., last]; the closing edge is last -> start.
+            let last = *cycle.last().unwrap_or(&start);
+            let closing = succ[last].iter().find(|(v, _)| *v == start).map(|(_, i)| *i).unwrap_or_default();
+            let mut names: Vec<&str> = cycle.iter().map(|&i| ids[i]).collect();
+            names.push(ids[start]);
+            self.error(
+                self.key_at(&node_path(ids[start], &["inputs", closing])),
+                format!("cycle with no delay: {}", names.join(" -> ")),
+                "make one node periodic (rate_hz) or mark one input `trigger: false`",
+            );
+        }
+    }
+}
+
+fn kind_of(node: &NodeSpec) -> &str {
+    node.operator.as_deref().or(node.exe.as_deref()).unwrap_or("?")
+}
+
+/// Strongly connected components that contain a cycle (more than one node, or a self-loop),
+/// each sorted, smallest node first. Iterative Tarjan.
+fn strongly_connected(succ: &[Vec<(usize, &str)>]) -> Vec<Vec<usize>> {
+    let n = succ.len();
+    let mut index = vec![usize::MAX; n];
+    let mut low = vec![0; n];
+    let mut on_stack = vec![false; n];
+    let mut stack = Vec::new();
+    let mut next = 0;
+    let mut out = Vec::new();
+    for root in 0..n {
+        if index[root] != usize::MAX {
+            continue;
+        }
+        let mut work: Vec<(usize, usize)> = vec![(root, 0)];
+        index[root] = next;
+        low[root] = next;
+        next += 1;
+        stack.push(root);
+        on_stack[root] = true;
+        while let Some(&mut (v, ref mut edge)) = work.last_mut() {
+            if let Some(&(w, _)) = succ[v].get(*edge) {
+                *edge += 1;
+                if index[w] == usize::MAX {
+                    index[w] = next;
+                    low[w] = next;
+                    next += 1;
+                    stack.push(w);
+                    on_stack[w] = true;
+                    work.push((w, 0));
+                } else if on_stack[w] {
+                    low[v] = low[v].min(index[w]);
+                }
+                continue;
+            }
+            work.pop();
+            if let Some(&(parent, _)) = work.last() {
+                low[parent] = low[parent].min(low[v]);
+            }
+            if low[v] == index[v] {
+                let mut component = Vec::new();
+                while let Some(w) = stack.pop() {
+                    on_stack[w] = false;
+                    component.push(w);
+                    if w == v {
+                        break;
+                    }
+                }
+                let cyclic = component.len() > 1 || succ[v].iter().any(|(w, _)| *w == v);
+                if cyclic {
+                    component.sort_unstable();
+                    out.push(component);
+                }
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+/// The shortest cycle through `start` inside `component`, as the nodes from `start` on.
+fn shortest_cycle(start: usize, component: &[usize], succ: &[Vec<(usize, &str)>]) -> Option<Vec<usize>> {
+    let inside: BTreeSet<usize> = component.iter().copied().collect();
+    let mut parent: BTreeMap<usize, usize> = BTreeMap::new();
+    let mut queue = VecDeque::from([start]);
+    let mut seen = BTreeSet::from([start]);
+    while let Some(u) = queue.pop_front() {
+        // Successors in id order keep the reported cycle deterministic.
+        let mut next: Vec<usize> = succ[u].iter().map(|(v, _)| *v).filter(|v| inside.contains(v)).collect();
+        next.sort_unstable();
+        for v in next {
+            if v == start {
+                let mut path = vec![u];
+                let mut cur = u;
+                while let Some(&p) = parent.get(&cur) {
+                    path.push(p);
+                    cur = p;
+                }
+                path.reverse();
+                return Some(path);
+            }
+            if seen.insert(v) {
+                parent.insert(v, u);
+                queue.push_back(v);
+            }
+        }
+    }
+    None
+}
+
+/// Where an `exe:` names an executable: a path with `/` is relative to the graph file's folder;
+/// a bare name is looked up next to the running executable, then on `PATH`.
+fn resolve_exe(exe: &str, graph_file: &Path) -> Result<PathBuf, String> {
+    let mut tried = Vec::new();
+    let candidates: Vec<PathBuf> = if exe.contains('/') {
+        let dir = graph_file.parent().unwrap_or(Path::new(""));
+        vec![dir.join(exe)]
+    } else {
+        let mut c = Vec::new();
+        if let Some(dir) = std::env::current_exe().ok().as_deref().and_then(Path::parent) {
+            c.push(dir.join(exe));
+        }
+        if let Some(path) = std::env::var_os("PATH") {
+            c.extend(std::env::split_paths(&path).filter(|d| !d.as_os_str().is_empty()).map(|d| d.join(exe)));
+        }
+        c
+    };
+    for candidate in candidates {
+        if is_executable(&candidate) {
+            let absolute = std::fs::canonicalize(&candidate)
+                .or_else(|_| std::path::absolute(&candidate))
+                .unwrap_or(candidate);
+            return Ok(absolute);
+        }
+        tried.push(candidate.display().to_string());
+    }
+    let how = if exe.contains('/') {
+        "a path with `/` is relative to the graph file's folder"
+    } else {
+        "a bare name is looked up next to the dexflow executable, then on PATH"
+    };
+    let shown = if tried.len() > 4 { format!("{} and {} more", tried[..4].join(", "), tried.len() - 4) } else { tried.join(", ") };
+    Err(format!("{how}; tried {shown}"))
+}
+
+fn is_executable(p: &Path) -> bool {
+    let Ok(meta) = std::fs::metadata(p) else { return false };
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        meta.is_file() && meta.permissions().mode() & 0o111 != 0
+    }
+    #[cfg(not(unix))]
+    {
+        meta.is_file()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn service_names() {
+        for ok in ["cam", "cam-1", "Cam_2", "9", "-x"] {
+            assert!(valid_name(ok), "{ok}");
+        }
+        for bad in ["", "_cam", "cam/1", "cam 1", "câm", "a.b"] {
+            assert!(!valid_name(bad), "{bad}");
+        }
+    }
+
+    #[test]
+    fn tarjan_finds_cycles_and_self_loops() {
+        // 0 -> 1 -> 2 -> 0, 3 -> 3, 4 -> 0
+        let succ = vec![vec![(1, "a")], vec![(2, "a")], vec![(0, "a")], vec![(3, "a")], vec![(0, "a")]];
+        assert_eq!(strongly_connected(&succ), vec![vec![0, 1, 2], vec![3]]);
+        assert_eq!(shortest_cycle(0, &[0, 1, 2], &succ), Some(vec![0, 1, 2]));
+        assert_eq!(shortest_cycle(3, &[3], &succ), Some(vec![3]));
+    }
+
+    #[test]
+    fn periods_print_short() {
+        assert_eq!(ms(1000.0 / 60.0), "16.667");
+        assert_eq!(ms(50.0), "50");
+        assert_eq!(ms(0.5), "0.5");
+    }
+}

@@ -1,0 +1,558 @@
+//! The host: owns a node's iceoryx2 ports, timer and deadlines, and calls its operator.
+//!
+//! `Host<S, O>` is generic over the iceoryx2 service type: `ipc::Service` for a node in its own
+//! process, `local::Service` for in-process tests and deterministic simulation. The same operator
+//! code runs both ways.
+
+use core::cell::{Cell, RefCell};
+use core::sync::atomic::{AtomicBool, Ordering};
+use core::time::Duration;
+use std::collections::BTreeMap;
+
+use dexflow_schemas::{FrameName, Header};
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::prelude::*;
+
+use crate::clock::{self, Periodic, SleepResult, now_ns};
+use crate::graph::MissPolicy;
+use crate::histogram::Histogram;
+use crate::launch::{NodeLaunch, stats_service};
+use crate::operator::{Ctx, InitError, InputMode, InputSlot, Operator, OutputSlot, PortDecl, Step, StepError};
+use crate::port::{EdgeParams, PortError, Transport, event_service};
+use crate::stats::{InputStats, LatencyFigures, MAX_REPORTED_INPUTS, NodeStats, node_state};
+
+/// How often statistics are published and housekeeping runs.
+pub const HOUSEKEEPING_NS: u64 = 200_000_000;
+
+/// Why a host could not start or had to stop.
+#[derive(Debug, thiserror::Error)]
+pub enum HostError {
+    /// The operator refused its config or failed to start.
+    #[error("node `{node}`: {source}")]
+    Init {
+        /// Node id.
+        node: String,
+        /// Why.
+        source: InitError,
+    },
+    /// A port could not be opened (type mismatch included).
+    #[error("node `{node}`, port `{port}`: {source}")]
+    Port {
+        /// Node id.
+        node: String,
+        /// Port name.
+        port: String,
+        /// Why.
+        source: PortError,
+    },
+    /// The graph and the operator disagree on ports.
+    #[error("node `{node}`: {message}")]
+    Wiring {
+        /// Node id.
+        node: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// iceoryx2 failed outside a port.
+    #[error("node `{node}`: iceoryx2: {message}")]
+    Transport {
+        /// Node id.
+        node: String,
+        /// iceoryx2's error.
+        message: String,
+    },
+    /// The `stop` miss policy fired.
+    #[error("node `{node}` stopped by its miss policy: {what}")]
+    MissStop {
+        /// Node id.
+        node: String,
+        /// What was missed.
+        what: String,
+    },
+    /// A step returned an error and the node does not continue on errors.
+    #[error("node `{node}`: step failed: {source}")]
+    Step {
+        /// Node id.
+        node: String,
+        /// The error.
+        source: StepError,
+    },
+}
+
+/// How a run ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RunEnd {
+    /// Stop was requested (signal or control).
+    Stopped,
+    /// The operator said it was done.
+    Done,
+}
+
+struct InputInfo {
+    name: String,
+    deadline_ns: Option<u64>,
+    trigger: bool,
+    required: bool,
+    stats: InputStats,
+    edge: Option<EdgeParams>,
+}
+
+/// A node: an operator with its ports on service type `S`.
+pub struct Host<S: Transport, O: Operator> {
+    node: Node<S>,
+    launch: NodeLaunch,
+    operator: O,
+    inputs: Vec<InputSlot>,
+    info: Vec<InputInfo>,
+    outputs: Vec<OutputSlot>,
+    stats_publisher: Publisher<S, NodeStats, ()>,
+    step_ns: Histogram,
+    jitter_ns: Histogram,
+    stats: NodeStats,
+    steps: u64,
+    started_ns: u64,
+    last_step_ns: u64,
+    next_housekeeping_ns: u64,
+    /// Node-deadline misses counted for an input-triggered node since its last step.
+    idle_misses: u64,
+    rt_applied: u32,
+}
+
+impl<S: Transport, O: Operator> core::fmt::Debug for Host<S, O> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("Host").field("node", &self.launch.node).field("kind", &O::KIND).finish()
+    }
+}
+
+/// Parses a node's config as the operator's config type, naming the failing path.
+pub fn parse_config<O: Operator>(config: &serde_json::Value) -> Result<O::Config, InitError> {
+    let value = if config.is_null() { serde_json::Value::Object(Default::default()) } else { config.clone() };
+    serde_path_to_error::deserialize::<_, O::Config>(value).map_err(|e| {
+        let path = e
+            .path()
+            .iter()
+            .filter_map(|seg| match seg {
+                serde_path_to_error::Segment::Map { key } => Some(crate::catalog::PathSegment::Key(key.clone())),
+                serde_path_to_error::Segment::Seq { index } => Some(crate::catalog::PathSegment::Index(*index)),
+                _ => None,
+            })
+            .collect();
+        InitError::Config { path, message: e.into_inner().to_string() }
+    })
+}
+
+/// Creates the operator for its description only (what `dexflow check` does).
+pub fn describe<O: Operator>(
+    config: &serde_json::Value,
+) -> Result<crate::catalog::OperatorDescription, crate::catalog::ConfigError> {
+    let cfg = parse_config::<O>(config).map_err(InitError::into_config_error)?;
+    let mut decl = PortDecl::new();
+    O::new(cfg, &mut decl).map_err(InitError::into_config_error)?;
+    let (inputs, outputs) = decl.infos();
+    Ok(crate::catalog::OperatorDescription { inputs, outputs, state_version: O::STATE_VERSION })
+}
+
+impl<S: Transport, O: Operator> Host<S, O>
+where
+    Listener<S>: SynchronousMultiplexing,
+{
+    /// Creates the node, the operator and its ports, and starts the operator.
+    pub fn launch(launch: NodeLaunch, config: &iceoryx2::config::Config) -> Result<Self, HostError> {
+        let name = launch.node.clone();
+        let transport = |e: &dyn core::fmt::Debug| HostError::Transport { node: name.clone(), message: format!("{e:?}") };
+        let node_name = NodeName::new(&format!("{}/{}", launch.graph, launch.node)).map_err(|e| transport(&e))?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            .config(config)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<S>()
+            .map_err(|e| transport(&e))?;
+
+        let cfg = parse_config::<O>(&launch.config).map_err(|source| HostError::Init { node: name.clone(), source })?;
+        let mut decl = PortDecl::new();
+        let mut operator = O::new(cfg, &mut decl).map_err(|source| HostError::Init { node: name.clone(), source })?;
+
+        for port in launch.inputs.keys() {
+            if !decl.inputs.iter().any(|d| &d.name == port) {
+                return Err(HostError::Wiring {
+                    node: name,
+                    message: format!("the graph connects input `{port}`, which `{}` does not declare", O::KIND),
+                });
+            }
+        }
+        let mut inputs = Vec::new();
+        let mut info = Vec::new();
+        for d in &decl.inputs {
+            let l = launch.inputs.get(&d.name);
+            if l.is_none() && d.required {
+                return Err(HostError::Wiring { node: name, message: format!("required input `{}` is not connected", d.name) });
+            }
+            let port = match l {
+                Some(l) => {
+                    let mut edge = l.edge.clone();
+                    edge.buffer = l.queue.max(1).min(edge.buffer);
+                    let p = S::open_input(d.kind.as_ref(), &node, &EdgeParams { buffer: l.edge.buffer, ..edge })
+                        .map_err(|source| HostError::Port { node: name.clone(), port: d.name.clone(), source })?;
+                    Some(RefCell::new(p))
+                }
+                None => None,
+            };
+            inputs.push(InputSlot {
+                port,
+                mode: d.mode,
+                last_rx_ns: Cell::new(0),
+                fresh: Cell::new(false),
+                stale: Cell::new(false),
+                received: Cell::new(0),
+                latency: RefCell::new(Histogram::new()),
+            });
+            info.push(InputInfo {
+                name: d.name.clone(),
+                deadline_ns: l.and_then(|l| l.deadline_ns),
+                trigger: l.is_some_and(|l| l.trigger),
+                required: d.required,
+                stats: InputStats { name: FrameName::new(&d.name), ..Default::default() },
+                edge: l.map(|l| l.edge.clone()),
+            });
+        }
+        let mut outputs = Vec::new();
+        for d in &decl.outputs {
+            let edge = launch.outputs.get(&d.name).ok_or_else(|| HostError::Wiring {
+                node: name.clone(),
+                message: format!("output `{}` has no service in the launch plan", d.name),
+            })?;
+            let p = S::open_output(d.kind.as_ref(), &node, edge)
+                .map_err(|source| HostError::Port { node: name.clone(), port: d.name.clone(), source })?;
+            outputs.push(OutputSlot { port: RefCell::new(p), seq: Cell::new(0), failures: Cell::new(0) });
+        }
+
+        let stats_name = ServiceName::new(&stats_service(&launch.graph, &launch.node)).map_err(|e| transport(&e))?;
+        let stats_publisher = node
+            .service_builder(&stats_name)
+            .publish_subscribe::<NodeStats>()
+            .enable_safe_overflow(true)
+            .history_size(1)
+            .subscriber_max_buffer_size(4)
+            .max_subscribers(8)
+            .max_publishers(2)
+            .open_or_create()
+            .map_err(|e| transport(&e))?
+            .publisher_builder()
+            .create()
+            .map_err(|e| transport(&e))?;
+
+        operator.start().map_err(|source| HostError::Init { node: name.clone(), source })?;
+        let mut stats: NodeStats = dexflow_schemas::zeroed();
+        stats.node = FrameName::new(&launch.node);
+        stats.pid = std::process::id();
+        stats.state = node_state::RUNNING;
+        stats.rt_applied = 2;
+        let now = now_ns();
+        Ok(Self {
+            node,
+            launch,
+            operator,
+            inputs,
+            info,
+            outputs,
+            stats_publisher,
+            step_ns: Histogram::new(),
+            jitter_ns: Histogram::new(),
+            stats,
+            steps: 0,
+            started_ns: now,
+            last_step_ns: now,
+            next_housekeeping_ns: now,
+            idle_misses: 0,
+            rt_applied: 2,
+        })
+    }
+
+    /// The operator (for tests and hot swap).
+    pub fn operator(&self) -> &O {
+        &self.operator
+    }
+
+    /// The node's launch description.
+    pub fn launch_spec(&self) -> &NodeLaunch {
+        &self.launch
+    }
+
+    /// Records whether the node's real-time settings were applied (shown in `dexflow top`).
+    pub fn set_rt_applied(&mut self, all: bool) {
+        self.rt_applied = u32::from(all);
+    }
+
+    /// Takes pending samples of latest-value inputs and updates freshness and deadlines.
+    /// Returns whether a triggering input received something.
+    fn receive(&mut self, now: u64) -> bool {
+        let mut triggered = false;
+        for (slot, info) in self.inputs.iter().zip(self.info.iter_mut()) {
+            slot.fresh.set(false);
+            let Some(cell) = slot.port.as_ref() else { continue };
+            if slot.mode == InputMode::Latest {
+                let mut port = cell.borrow_mut();
+                let mut got = 0u64;
+                loop {
+                    match port.receive_one() {
+                        Ok(true) => {
+                            got += 1;
+                            if let Some(raw) = port.held() {
+                                // SAFETY: `held` points into the sample the port holds.
+                                slot.note_received(unsafe { &*raw.header }, now);
+                            }
+                        }
+                        Ok(false) => break,
+                        Err(_) => {
+                            self.stats.receive_failures += 1;
+                            break;
+                        }
+                    }
+                }
+                if got > 0 {
+                    slot.fresh.set(true);
+                    slot.last_rx_ns.set(now);
+                    info.stats.superseded += got - 1;
+                    triggered |= info.trigger;
+                }
+            } else if cell.borrow().has_samples() {
+                triggered |= info.trigger;
+            }
+            if let Some(d) = info.deadline_ns {
+                let since = if slot.last_rx_ns.get() == 0 { self.started_ns } else { slot.last_rx_ns.get() };
+                let stale = now.saturating_sub(since) > d;
+                if stale && !slot.stale.get() {
+                    info.stats.misses += 1;
+                }
+                slot.stale.set(stale);
+            }
+        }
+        triggered
+    }
+
+    /// One step at `now`: receive, apply input deadlines and the miss policy, step the operator.
+    pub fn step_at(&mut self, now: u64) -> Result<Step, HostError> {
+        self.receive(now);
+        if let Some(i) = self.info.iter().zip(&self.inputs).position(|(i, s)| i.required && s.stale.get()) {
+            match self.launch.on_miss {
+                MissPolicy::Warn => {}
+                MissPolicy::Hold => {
+                    self.stats.held += 1;
+                    return Ok(Step::Continue);
+                }
+                MissPolicy::Stop => {
+                    return Err(HostError::MissStop {
+                        node: self.launch.node.clone(),
+                        what: format!("input `{}` had no data within its deadline", self.info[i].name),
+                    });
+                }
+            }
+        }
+        let t0 = now_ns();
+        let mut ctx = Ctx { now_ns: now, tick: self.steps, inputs: &self.inputs, outputs: &self.outputs, origin_ns: Cell::new(u64::MAX) };
+        let r = self.operator.step(&mut ctx);
+        let took = now_ns().saturating_sub(t0);
+        self.step_ns.record(took);
+        self.steps += 1;
+        self.last_step_ns = now;
+        self.idle_misses = 0;
+        if self.launch.rate_hz.is_some() && self.launch.deadline_ns.is_some_and(|d| took > d) {
+            self.stats.misses += 1;
+            if self.launch.on_miss == MissPolicy::Stop {
+                return Err(HostError::MissStop { node: self.launch.node.clone(), what: format!("a step took {took} ns") });
+            }
+        }
+        match r {
+            Ok(s) => Ok(s),
+            Err(e) => {
+                self.stats.step_errors += 1;
+                if self.launch.on_miss == MissPolicy::Stop {
+                    Err(HostError::Step { node: self.launch.node.clone(), source: e })
+                } else {
+                    Ok(Step::Continue)
+                }
+            }
+        }
+    }
+
+    /// The node's current statistics.
+    pub fn stats(&mut self) -> NodeStats {
+        let mut s = self.stats;
+        s.steps = self.steps;
+        s.step_ns = LatencyFigures::of(&self.step_ns);
+        s.jitter_ns = LatencyFigures::of(&self.jitter_ns);
+        s.rt_applied = self.rt_applied;
+        s.send_failures = self.outputs.iter().map(|o| o.failures.get()).sum();
+        s.input_count = self.info.len().min(MAX_REPORTED_INPUTS) as u32;
+        for ((dst, info), slot) in s.inputs.iter_mut().zip(&self.info).zip(&self.inputs) {
+            *dst = info.stats;
+            dst.received = slot.received.get();
+            dst.latency = LatencyFigures::of(&slot.latency.borrow());
+        }
+        s
+    }
+
+    /// Publishes statistics and runs the operator's housekeeping when due.
+    fn housekeeping(&mut self, now: u64, force: bool) {
+        if !force && now < self.next_housekeeping_ns {
+            return;
+        }
+        self.next_housekeeping_ns = now + HOUSEKEEPING_NS;
+        self.operator.housekeeping();
+        let mut s = self.stats();
+        s.header = Header { seq: self.steps, capture_ns: now, origin_ns: now, publish_ns: now_ns() };
+        let _ = self.stats_publisher.send_copy(s);
+    }
+
+    /// Runs until `stop` is set or the operator is done: periodic, input-triggered or spinning
+    /// as the launch says.
+    pub fn run(&mut self, stop: &AtomicBool) -> Result<RunEnd, HostError> {
+        self.housekeeping(now_ns(), true);
+        let r = match self.launch.rate_hz {
+            Some(rate) => self.run_periodic(rate, stop),
+            None if self.launch.spin => self.run_spinning(stop),
+            None => self.run_triggered(stop),
+        };
+        self.stats.state = node_state::STOPPING;
+        self.housekeeping(now_ns(), true);
+        r
+    }
+
+    fn run_periodic(&mut self, rate: f64, stop: &AtomicBool) -> Result<RunEnd, HostError> {
+        let mut schedule = Periodic::from_rate(now_ns(), rate)
+            .map_err(|e| HostError::Wiring { node: self.launch.node.clone(), message: e.to_string() })?;
+        loop {
+            let tick = schedule.advance(now_ns());
+            self.stats.skipped_ticks += tick.skipped;
+            if self.launch.spin {
+                while now_ns() < tick.scheduled_ns {
+                    if stop.load(Ordering::Relaxed) {
+                        return Ok(RunEnd::Stopped);
+                    }
+                    core::hint::spin_loop();
+                }
+            } else if clock::sleep_until_ns(tick.scheduled_ns, stop) == SleepResult::Stopped {
+                return Ok(RunEnd::Stopped);
+            }
+            let now = now_ns();
+            self.jitter_ns.record(now.saturating_sub(tick.scheduled_ns));
+            if self.step_at(now)? == Step::Done {
+                return Ok(RunEnd::Done);
+            }
+            self.housekeeping(now_ns(), false);
+            if stop.load(Ordering::Relaxed) {
+                return Ok(RunEnd::Stopped);
+            }
+        }
+    }
+
+    fn trigger_listeners(&self) -> Result<Vec<Listener<S>>, HostError> {
+        let mut listeners = Vec::new();
+        for info in &self.info {
+            let (true, Some(edge)) = (info.trigger, info.edge.as_ref()) else { continue };
+            let transport = |e: &dyn core::fmt::Debug| HostError::Transport { node: self.launch.node.clone(), message: format!("{e:?}") };
+            let name = ServiceName::new(&edge.service).map_err(|e| transport(&e))?;
+            let l = event_service(&self.node, &name, edge)
+                .map_err(|source| HostError::Port { node: self.launch.node.clone(), port: info.name.clone(), source })?
+                .listener_builder()
+                .create()
+                .map_err(|e| transport(&e))?;
+            listeners.push(l);
+        }
+        Ok(listeners)
+    }
+
+    fn check_idle_deadline(&mut self, now: u64) -> Result<(), HostError> {
+        if let Some(d) = self.launch.deadline_ns {
+            let due = now.saturating_sub(self.last_step_ns) / d.max(1);
+            if due > self.idle_misses {
+                self.stats.misses += due - self.idle_misses;
+                self.idle_misses = due;
+                if self.launch.on_miss == MissPolicy::Stop {
+                    return Err(HostError::MissStop {
+                        node: self.launch.node.clone(),
+                        what: format!("no input for {} ms", now.saturating_sub(self.last_step_ns) / 1_000_000),
+                    });
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn run_triggered(&mut self, stop: &AtomicBool) -> Result<RunEnd, HostError> {
+        let listeners = self.trigger_listeners()?;
+        let waitset = WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<S>()
+            .map_err(|e| HostError::Transport { node: self.launch.node.clone(), message: format!("{e:?}") })?;
+        let mut guards = Vec::new();
+        for l in &listeners {
+            guards.push(waitset.attach_notification(l).map_err(|e| HostError::Transport {
+                node: self.launch.node.clone(),
+                message: format!("{e:?}"),
+            })?);
+        }
+        // Samples that arrived before the listeners existed (history) get a first step.
+        let mut pending = true;
+        loop {
+            if stop.load(Ordering::Relaxed) {
+                return Ok(RunEnd::Stopped);
+            }
+            if pending {
+                for l in &listeners {
+                    let _ = l.try_wait(|_| {});
+                }
+                let now = now_ns();
+                if self.step_at(now)? == Step::Done {
+                    return Ok(RunEnd::Done);
+                }
+            }
+            let now = now_ns();
+            self.check_idle_deadline(now)?;
+            self.housekeeping(now, false);
+            let mut timeout = self.next_housekeeping_ns.saturating_sub(now).max(1_000_000);
+            if let Some(d) = self.launch.deadline_ns {
+                let next_miss = self.last_step_ns + d * (self.idle_misses + 1);
+                timeout = timeout.min(next_miss.saturating_sub(now).max(100_000));
+            }
+            let mut woke = false;
+            waitset
+                .wait_and_process_once_with_timeout(
+                    |_| {
+                        woke = true;
+                        CallbackProgression::Continue
+                    },
+                    Duration::from_nanos(timeout),
+                )
+                .map_err(|e| HostError::Transport { node: self.launch.node.clone(), message: format!("{e:?}") })?;
+            pending = woke;
+        }
+    }
+
+    fn run_spinning(&mut self, stop: &AtomicBool) -> Result<RunEnd, HostError> {
+        loop {
+            if stop.load(Ordering::Relaxed) {
+                return Ok(RunEnd::Stopped);
+            }
+            let any = self
+                .inputs
+                .iter()
+                .zip(&self.info)
+                .any(|(s, i)| i.trigger && s.port.as_ref().is_some_and(|p| p.borrow().has_samples()));
+            let now = now_ns();
+            if any && self.step_at(now)? == Step::Done {
+                return Ok(RunEnd::Done);
+            }
+            self.check_idle_deadline(now)?;
+            self.housekeeping(now, false);
+            core::hint::spin_loop();
+        }
+    }
+
+    /// Names and figures of the inputs, for reports.
+    pub fn input_figures(&self) -> BTreeMap<String, LatencyFigures> {
+        self.info.iter().zip(&self.inputs).map(|(i, s)| (i.name.clone(), LatencyFigures::of(&s.latency.borrow()))).collect()
+    }
+}

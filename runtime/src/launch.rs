@@ -1,0 +1,178 @@
+//! What the supervisor hands a node process: everything resolved from the checked graph, so the
+//! node needs neither the graph file nor the catalog.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::graph::{CheckedGraph, MissPolicy, RestartSpec, RtSpec};
+use crate::port::EdgeParams;
+
+/// Environment variable carrying a [`NodeLaunch`] as JSON to a node process.
+pub const LAUNCH_ENV: &str = "DEXFLOW_NODE_LAUNCH";
+/// Environment variable naming an iceoryx2 prefix, isolating one graph run (tests use it).
+pub const PREFIX_ENV: &str = "DEXFLOW_IOX_PREFIX";
+
+/// One input of a launched node.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InputLaunch {
+    /// The edge it subscribes to.
+    pub edge: EdgeParams,
+    /// Per-subscriber queue length.
+    pub queue: usize,
+    /// Age after which the input counts as missing.
+    pub deadline_ns: Option<u64>,
+    /// Whether a sample wakes an input-triggered node.
+    pub trigger: bool,
+    /// `node/output` it comes from (for messages).
+    pub from: String,
+}
+
+/// Everything a node process needs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NodeLaunch {
+    /// Graph name.
+    pub graph: String,
+    /// Node id.
+    pub node: String,
+    /// The operator kind, or the executable for external operators.
+    pub operator: String,
+    /// The executable to start (`None`: the `dexflow` binary itself, `dexflow node`).
+    pub exe: Option<String>,
+    /// The operator config.
+    pub config: serde_json::Value,
+    /// Inputs by port name.
+    pub inputs: BTreeMap<String, InputLaunch>,
+    /// Outputs by port name.
+    pub outputs: BTreeMap<String, EdgeParams>,
+    /// Periodic rate.
+    pub rate_hz: Option<f64>,
+    /// Node deadline.
+    pub deadline_ns: Option<u64>,
+    /// Miss policy.
+    pub on_miss: MissPolicy,
+    /// Busy-poll instead of sleeping.
+    pub spin: bool,
+    /// Real-time settings.
+    pub rt: RtSpec,
+    /// Restart policy (used by the supervisor only).
+    pub restart: RestartSpec,
+    /// Seconds the node may take to become ready.
+    pub ready_timeout_s: f64,
+    /// Host the node is placed on.
+    pub host: String,
+}
+
+/// Service name of a node's output.
+pub fn output_service(graph: &str, node: &str, output: &str) -> String {
+    format!("dexflow/{graph}/{node}/{output}")
+}
+
+/// Service name of a node's statistics (and heartbeat).
+pub fn stats_service(graph: &str, node: &str) -> String {
+    format!("dexflow/{graph}/_stats/{node}")
+}
+
+/// Service name of the supervisor's control service.
+pub fn control_service(graph: &str) -> String {
+    format!("dexflow/{graph}/_control")
+}
+
+/// Subscribers beyond the graph's own consumers that an edge admits: the recorder, `dexflow echo`
+/// / `hz`, Python clients and a hot-swap standby.
+pub const EXTRA_SUBSCRIBERS: usize = 6;
+/// Default queue of a latest-value input.
+pub const DEFAULT_QUEUE: usize = 2;
+/// Largest queue any subscriber of a fixed-size edge may ask for.
+pub const MAX_FIXED_QUEUE: usize = 16;
+
+/// Resolves every node of a checked graph into its launch description.
+pub fn plan(g: &CheckedGraph) -> BTreeMap<String, NodeLaunch> {
+    let graph = &g.spec.graph;
+    // Edge parameters per `node/output`, from the producer's declaration and its consumers.
+    let mut edges: BTreeMap<(String, String), EdgeParams> = BTreeMap::new();
+    for (id, node) in &g.nodes {
+        for out in &node.description.outputs {
+            let consumers = g
+                .spec
+                .nodes
+                .values()
+                .flat_map(|n| n.inputs.values())
+                .filter(|i| i.source() == Some((id.as_str(), out.name.as_str())))
+                .count();
+            let slice = out.max_slice_len.is_some();
+            let largest_queue = g
+                .spec
+                .nodes
+                .values()
+                .flat_map(|n| n.inputs.values())
+                .filter(|i| i.source() == Some((id.as_str(), out.name.as_str())))
+                .filter_map(|i| i.queue)
+                .max()
+                .unwrap_or(DEFAULT_QUEUE);
+            // Big payloads get small buffers: shared memory is sized for the maxima.
+            let buffer = if slice { largest_queue.max(DEFAULT_QUEUE) } else { largest_queue.max(MAX_FIXED_QUEUE) };
+            edges.insert(
+                (id.clone(), out.name.clone()),
+                EdgeParams {
+                    service: output_service(graph, id, &out.name),
+                    buffer,
+                    max_subscribers: consumers + EXTRA_SUBSCRIBERS,
+                    max_publishers: 2,
+                    max_slice_len: out.max_slice_len.unwrap_or(0),
+                },
+            );
+        }
+    }
+    let mut plan = BTreeMap::new();
+    for (id, spec) in &g.spec.nodes {
+        let checked = &g.nodes[id];
+        let mut inputs = BTreeMap::new();
+        for (port, input) in &spec.inputs {
+            let Some((src, out)) = input.source() else { continue };
+            let Some(edge) = edges.get(&(src.to_owned(), out.to_owned())) else { continue };
+            inputs.insert(
+                port.clone(),
+                InputLaunch {
+                    edge: edge.clone(),
+                    queue: input.queue.unwrap_or(DEFAULT_QUEUE).min(edge.buffer),
+                    deadline_ns: input.deadline_ms.map(ms_to_ns),
+                    trigger: input.trigger,
+                    from: input.from.clone(),
+                },
+            );
+        }
+        let outputs = checked
+            .description
+            .outputs
+            .iter()
+            .filter_map(|o| edges.get(&(id.clone(), o.name.clone())).map(|e| (o.name.clone(), e.clone())))
+            .collect();
+        let deadline_ns = spec.deadline_ms.map(ms_to_ns).or_else(|| spec.rate_hz.map(|r| (1e9 / r) as u64));
+        plan.insert(
+            id.clone(),
+            NodeLaunch {
+                graph: graph.clone(),
+                node: id.clone(),
+                operator: spec.operator.clone().or_else(|| spec.exe.clone()).unwrap_or_default(),
+                exe: checked.exe.as_ref().map(|p| p.display().to_string()),
+                config: spec.config.clone(),
+                inputs,
+                outputs,
+                rate_hz: spec.rate_hz,
+                deadline_ns,
+                on_miss: spec.on_miss,
+                spin: spec.spin,
+                rt: spec.rt.clone(),
+                restart: spec.restart.clone(),
+                ready_timeout_s: spec.ready_timeout_s.unwrap_or(10.0),
+                host: checked.host.clone(),
+            },
+        );
+    }
+    plan
+}
+
+fn ms_to_ns(ms: f64) -> u64 {
+    (ms * 1e6).round() as u64
+}

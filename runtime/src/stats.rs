@@ -1,0 +1,119 @@
+//! Per-node statistics, published by every host a few times a second on
+//! `dexflow/<graph>/_stats/<node>`. The first sample tells the supervisor the node is ready; the
+//! stream is its heartbeat; `dexflow top` shows it.
+
+use dexflow_schemas::{FrameName, Header, Plain, Stamped, ZeroCopySend};
+
+use crate::histogram::Histogram;
+
+/// Most inputs a node reports figures for.
+pub const MAX_REPORTED_INPUTS: usize = 16;
+
+/// Node states in [`NodeStats::state`].
+pub mod node_state {
+    /// Ports open, stepping.
+    pub const RUNNING: u32 = 1;
+    /// Stopping on request.
+    pub const STOPPING: u32 = 2;
+    /// Started as a hot-swap replacement, not yet publishing.
+    pub const STANDBY: u32 = 3;
+}
+
+/// Five figures of a latency histogram, nanoseconds.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("dexflow.LatencyFigures.v1")]
+pub struct LatencyFigures {
+    /// Samples.
+    pub count: u64,
+    /// Median.
+    pub p50: u64,
+    /// 99th percentile.
+    pub p99: u64,
+    /// 99.9th percentile.
+    pub p999: u64,
+    /// Largest.
+    pub max: u64,
+}
+unsafe impl Plain for LatencyFigures {}
+
+impl LatencyFigures {
+    /// The figures of a histogram.
+    pub fn of(h: &Histogram) -> Self {
+        Self {
+            count: h.count(),
+            p50: h.value_at_quantile(0.5),
+            p99: h.value_at_quantile(0.99),
+            p999: h.value_at_quantile(0.999),
+            max: h.max(),
+        }
+    }
+}
+
+/// Figures of one input.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("dexflow.InputStats.v1")]
+pub struct InputStats {
+    /// Port name.
+    pub name: FrameName,
+    /// Samples received.
+    pub received: u64,
+    /// Samples replaced by a newer one before a step read them (latest-value inputs).
+    pub superseded: u64,
+    /// Times the input's deadline passed without data.
+    pub misses: u64,
+    /// Publish-to-receive latency.
+    pub latency: LatencyFigures,
+}
+unsafe impl Plain for InputStats {}
+
+/// Statistics of one node.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("dexflow.NodeStats.v1")]
+pub struct NodeStats {
+    /// Sample header.
+    pub header: Header,
+    /// Node id.
+    pub node: FrameName,
+    /// Process id.
+    pub pid: u32,
+    /// [`node_state`].
+    pub state: u32,
+    /// Steps taken.
+    pub steps: u64,
+    /// Periodic ticks that were skipped because a step overran.
+    pub skipped_ticks: u64,
+    /// Node deadline misses (overruns, or no trigger in time).
+    pub misses: u64,
+    /// Steps skipped by the `hold` miss policy.
+    pub held: u64,
+    /// Steps that returned an error.
+    pub step_errors: u64,
+    /// Samples that could not be sent.
+    pub send_failures: u64,
+    /// Receives that failed.
+    pub receive_failures: u64,
+    /// Step duration.
+    pub step_ns: LatencyFigures,
+    /// Lateness of periodic wake-ups against their absolute deadline.
+    pub jitter_ns: LatencyFigures,
+    /// Inputs in use in `inputs`.
+    pub input_count: u32,
+    /// Whether real-time settings were all applied (1), partly or not (0), or not asked for (2).
+    pub rt_applied: u32,
+    /// Per-input figures.
+    pub inputs: [InputStats; MAX_REPORTED_INPUTS],
+}
+
+impl Stamped for NodeStats {
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        &mut self.header
+    }
+}
+unsafe impl Plain for NodeStats {}
+impl dexflow_schemas::Message for NodeStats {}

@@ -1,0 +1,457 @@
+//! The supervisor: spawns one process per node, watches them, restarts by policy with backoff,
+//! sweeps dead iceoryx2 nodes, answers control requests, and on SIGINT / SIGTERM stops every
+//! child and leaves nothing behind in shared memory. It is off the data path.
+
+use core::sync::atomic::Ordering;
+use core::time::Duration;
+use std::collections::{BTreeMap, VecDeque};
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use dexflow_schemas::FrameName;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+
+use crate::control::{self, ControlResponse, MAX_NODES, NodeStatus, command, supervised_state};
+use crate::graph::{CheckedGraph, RestartPolicy};
+use crate::launch::{LAUNCH_ENV, NodeLaunch, PREFIX_ENV, plan, stats_service};
+use crate::node_main::{STOP, iceoryx_config, install_stop_handlers, quiet_iceoryx, remove_domain_counter_if_unused};
+use crate::stats::NodeStats;
+
+/// Lines of a child's output kept to explain a failure.
+const TAIL_LINES: usize = 20;
+
+/// Options of `dexflow run`.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Only the nodes placed on this host (all nodes when `None`).
+    pub host: Option<String>,
+    /// Stop after this long (tests, benchmarks); run until a signal when `None`.
+    pub duration: Option<Duration>,
+    /// The executable that runs built-in operators as `EXE node` (normally the `dexflow` binary).
+    pub node_exe: std::path::PathBuf,
+    /// Print one line per node state change.
+    pub verbose: bool,
+}
+
+/// Why a run failed.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// A node did not become ready.
+    #[error("node `{node}` did not become ready: {why}")]
+    NotReady {
+        /// Node id.
+        node: String,
+        /// Why, with the end of its output.
+        why: String,
+    },
+    /// A node exited more often than its restart limit allows, or with restart `never`.
+    #[error("node `{node}` {why}")]
+    NodeFailed {
+        /// Node id.
+        node: String,
+        /// What happened.
+        why: String,
+    },
+    /// The graph has no nodes on the chosen host.
+    #[error("no node of graph `{graph}` is placed on host `{host}`")]
+    NothingToRun {
+        /// Graph.
+        graph: String,
+        /// Host.
+        host: String,
+    },
+    /// iceoryx2 or the OS refused something.
+    #[error("{0}")]
+    System(String),
+}
+
+/// Summary of a finished run.
+#[derive(Debug, Clone)]
+pub struct RunSummary {
+    /// Last statistics of every node.
+    pub stats: BTreeMap<String, NodeStats>,
+    /// Restarts per node.
+    pub restarts: BTreeMap<String, u32>,
+}
+
+struct Supervised {
+    launch: NodeLaunch,
+    child: Option<Child>,
+    pid: u32,
+    state: u32,
+    restarts: u32,
+    consecutive: u32,
+    last_exit: i32,
+    restart_at: Option<Instant>,
+    started: Instant,
+    ready: bool,
+    tail: Arc<Mutex<VecDeque<String>>>,
+    stats: Subscriber<ipc::Service, NodeStats, ()>,
+    last_stats: Option<NodeStats>,
+}
+
+fn relay(name: String, stream: impl std::io::Read + Send + 'static, tail: Arc<Mutex<VecDeque<String>>>, to_stderr: bool) {
+    std::thread::spawn(move || {
+        for line in BufReader::new(stream).lines().map_while(Result::ok) {
+            if to_stderr {
+                eprintln!("[{name}] {line}");
+            } else {
+                println!("[{name}] {line}");
+            }
+            if let Ok(mut t) = tail.lock() {
+                if t.len() == TAIL_LINES {
+                    t.pop_front();
+                }
+                t.push_back(line);
+            }
+        }
+    });
+}
+
+fn exit_code(status: std::process::ExitStatus) -> i32 {
+    use std::os::unix::process::ExitStatusExt;
+    status.code().unwrap_or_else(|| -status.signal().unwrap_or(0))
+}
+
+fn describe_exit(code: i32) -> String {
+    if code < 0 { format!("was killed by signal {}", -code) } else { format!("exited with code {code}") }
+}
+
+impl Supervised {
+    fn spawn(&mut self, opts: &RunOptions, prefix: &Option<String>) -> Result<(), RunError> {
+        let json = serde_json::to_string(&self.launch).map_err(|e| RunError::System(e.to_string()))?;
+        let mut cmd = match &self.launch.exe {
+            Some(exe) => Command::new(exe),
+            None => {
+                let mut c = Command::new(&opts.node_exe);
+                c.arg("node");
+                c
+            }
+        };
+        cmd.env(LAUNCH_ENV, json).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped());
+        if let Some(p) = prefix {
+            cmd.env(PREFIX_ENV, p);
+        }
+        let mut child = cmd.spawn().map_err(|e| RunError::NotReady {
+            node: self.launch.node.clone(),
+            why: format!("cannot start `{}`: {e}", self.launch.exe.clone().unwrap_or_else(|| opts.node_exe.display().to_string())),
+        })?;
+        if let Ok(mut t) = self.tail.lock() {
+            t.clear();
+        }
+        if let Some(out) = child.stdout.take() {
+            relay(self.launch.node.clone(), out, self.tail.clone(), false);
+        }
+        if let Some(err) = child.stderr.take() {
+            relay(self.launch.node.clone(), err, self.tail.clone(), true);
+        }
+        self.pid = child.id();
+        self.child = Some(child);
+        self.state = supervised_state::STARTING;
+        self.started = Instant::now();
+        self.ready = false;
+        self.restart_at = None;
+        Ok(())
+    }
+
+    fn tail_text(&self) -> String {
+        // The relay threads may still be reading the last lines of a child that just exited.
+        std::thread::sleep(Duration::from_millis(50));
+        let t = self.tail.lock().map(|t| t.iter().cloned().collect::<Vec<_>>()).unwrap_or_default();
+        if t.is_empty() { String::new() } else { format!("; its last output:\n  {}", t.join("\n  ")) }
+    }
+
+    fn poll_stats(&mut self) {
+        while let Ok(Some(s)) = self.stats.receive() {
+            let s = *s.payload();
+            if s.pid == self.pid && self.pid != 0 {
+                self.ready = true;
+                if self.state == supervised_state::STARTING {
+                    self.state = supervised_state::RUNNING;
+                }
+                self.last_stats = Some(s);
+            }
+        }
+    }
+
+    fn status(&self) -> NodeStatus {
+        NodeStatus {
+            name: FrameName::new(&self.launch.node),
+            operator: FrameName::new(&self.launch.operator),
+            pid: if self.child.is_some() { self.pid } else { 0 },
+            state: self.state,
+            restarts: self.restarts,
+            last_exit: self.last_exit,
+        }
+    }
+}
+
+/// Removes what dead iceoryx2 nodes left behind. Serialised here: only the supervisor sweeps.
+fn sweep(node: &Node<ipc::Service>) {
+    let _ = node.try_cleanup_dead_nodes();
+}
+
+fn signal(pid: u32, sig: libc::c_int) {
+    // SAFETY: plain syscall on a child pid we own.
+    unsafe {
+        libc::kill(pid as libc::pid_t, sig);
+    }
+}
+
+/// Runs a checked graph until a signal, a stop request, `opts.duration`, or a failure.
+pub fn run(graph: &CheckedGraph, opts: &RunOptions) -> Result<RunSummary, RunError> {
+    install_stop_handlers();
+    quiet_iceoryx();
+    let config = iceoryx_config();
+    let prefix = std::env::var(PREFIX_ENV).ok();
+    let name = &graph.spec.graph;
+    let sys = |e: &dyn core::fmt::Debug| RunError::System(format!("{e:?}"));
+    let node = NodeBuilder::new()
+        .name(&NodeName::new(&format!("{name}/supervisor")).map_err(|e| sys(&e))?)
+        .config(&config)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| sys(&e))?;
+    sweep(&node);
+
+    let mut launches = plan(graph);
+    if let Some(h) = &opts.host {
+        launches.retain(|_, l| &l.host == h);
+        if launches.is_empty() {
+            return Err(RunError::NothingToRun { graph: name.clone(), host: h.clone() });
+        }
+    }
+    let control = control::control_port_factory(&node, name).map_err(RunError::System)?;
+    let server = control.server_builder().create().map_err(|e| sys(&e))?;
+
+    let mut nodes: BTreeMap<String, Supervised> = BTreeMap::new();
+    for (id, launch) in launches {
+        let stats_name = ServiceName::new(&stats_service(name, &id)).map_err(|e| sys(&e))?;
+        let stats = node
+            .service_builder(&stats_name)
+            .publish_subscribe::<NodeStats>()
+            .enable_safe_overflow(true)
+            .history_size(1)
+            .subscriber_max_buffer_size(4)
+            .max_subscribers(8)
+            .max_publishers(2)
+            .open_or_create()
+            .map_err(|e| sys(&e))?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| sys(&e))?;
+        nodes.insert(
+            id,
+            Supervised {
+                launch,
+                child: None,
+                pid: 0,
+                state: supervised_state::STARTING,
+                restarts: 0,
+                consecutive: 0,
+                last_exit: 0,
+                restart_at: None,
+                started: Instant::now(),
+                ready: false,
+                tail: Arc::new(Mutex::new(VecDeque::new())),
+                stats,
+                last_stats: None,
+            },
+        );
+    }
+
+    let result = supervise(&node, &server, &mut nodes, opts, &prefix, name);
+    shutdown(&node, &mut nodes);
+    let summary = RunSummary {
+        stats: nodes.iter().filter_map(|(k, n)| n.last_stats.map(|s| (k.clone(), s))).collect(),
+        restarts: nodes.iter().map(|(k, n)| (k.clone(), n.restarts)).collect(),
+    };
+    drop(server);
+    drop(control);
+    drop(nodes);
+    sweep(&node);
+    drop(node);
+    remove_domain_counter_if_unused(&config);
+    result.map(|()| summary)
+}
+
+type ControlServer = iceoryx2::port::server::Server<ipc::Service, control::ControlRequest, (), ControlResponse, ()>;
+
+fn supervise(
+    node: &Node<ipc::Service>,
+    server: &ControlServer,
+    nodes: &mut BTreeMap<String, Supervised>,
+    opts: &RunOptions,
+    prefix: &Option<String>,
+    graph: &str,
+) -> Result<(), RunError> {
+    for n in nodes.values_mut() {
+        n.spawn(opts, prefix)?;
+    }
+    // Readiness: every node must publish its first statistics within its ready timeout.
+    loop {
+        if STOP.load(Ordering::Relaxed) {
+            return Ok(());
+        }
+        let mut all = true;
+        for n in nodes.values_mut() {
+            n.poll_stats();
+            if n.ready {
+                continue;
+            }
+            all = false;
+            if let Some(status) = n.child.as_mut().and_then(|c| c.try_wait().ok().flatten()) {
+                let code = exit_code(status);
+                n.child = None;
+                return Err(RunError::NotReady { node: n.launch.node.clone(), why: format!("it {}{}", describe_exit(code), n.tail_text()) });
+            }
+            if n.started.elapsed().as_secs_f64() > n.launch.ready_timeout_s {
+                return Err(RunError::NotReady {
+                    node: n.launch.node.clone(),
+                    why: format!("no heartbeat within {} s (ready_timeout_s){}", n.launch.ready_timeout_s, n.tail_text()),
+                });
+            }
+        }
+        answer_control(server, nodes, graph);
+        if all {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    if opts.verbose {
+        eprintln!("dexflow: graph `{graph}` running with {} nodes", nodes.len());
+    }
+    let started = Instant::now();
+    loop {
+        if STOP.load(Ordering::Relaxed) {
+            return Ok(());
+        }
+        if opts.duration.is_some_and(|d| started.elapsed() >= d) {
+            return Ok(());
+        }
+        if answer_control(server, nodes, graph) {
+            return Ok(());
+        }
+        let mut exited = false;
+        for n in nodes.values_mut() {
+            n.poll_stats();
+            if let Some(status) = n.child.as_mut().and_then(|c| c.try_wait().ok().flatten()) {
+                exited = true;
+                let code = exit_code(status);
+                n.child = None;
+                n.last_exit = code;
+                let restart = match n.launch.restart.policy {
+                    RestartPolicy::Never => false,
+                    RestartPolicy::OnFailure => code != 0,
+                    RestartPolicy::Always => true,
+                };
+                if !restart {
+                    n.state = supervised_state::EXITED;
+                    if code != 0 {
+                        return Err(RunError::NodeFailed {
+                            node: n.launch.node.clone(),
+                            why: format!("{} and its restart policy is `never`{}", describe_exit(code), n.tail_text()),
+                        });
+                    }
+                    eprintln!("dexflow: node `{}` finished", n.launch.node);
+                    continue;
+                }
+                if n.restarts >= n.launch.restart.max_restarts {
+                    return Err(RunError::NodeFailed {
+                        node: n.launch.node.clone(),
+                        why: format!(
+                            "{} after {} restarts (max_restarts {}){}",
+                            describe_exit(code),
+                            n.restarts,
+                            n.launch.restart.max_restarts,
+                            n.tail_text()
+                        ),
+                    });
+                }
+                // A node that ran a while before failing starts its backoff afresh.
+                if n.started.elapsed() > Duration::from_secs(10) {
+                    n.consecutive = 0;
+                }
+                let backoff = (n.launch.restart.backoff_ms << n.consecutive.min(16)).min(n.launch.restart.max_backoff_ms);
+                n.consecutive += 1;
+                n.state = supervised_state::RESTARTING;
+                n.restart_at = Some(Instant::now() + Duration::from_millis(backoff));
+                eprintln!("dexflow: node `{}` {}; restarting in {backoff} ms", n.launch.node, describe_exit(code));
+            }
+        }
+        if exited {
+            sweep(node);
+        }
+        if nodes.values().all(|n| n.state == supervised_state::EXITED) {
+            return Ok(());
+        }
+        for n in nodes.values_mut() {
+            if n.restart_at.is_some_and(|t| Instant::now() >= t) {
+                n.restarts += 1;
+                n.spawn(opts, prefix)?;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Answers pending control requests; returns true when a stop was requested.
+fn answer_control(server: &ControlServer, nodes: &BTreeMap<String, Supervised>, graph: &str) -> bool {
+    let mut stop = false;
+    while let Ok(Some(req)) = server.receive() {
+        if req.payload().command == command::STOP {
+            stop = true;
+        }
+        let mut resp: ControlResponse = dexflow_schemas::zeroed();
+        resp.graph = FrameName::new(graph);
+        resp.supervisor_pid = std::process::id();
+        for (slot, n) in resp.nodes.iter_mut().zip(nodes.values()).take(MAX_NODES) {
+            *slot = n.status();
+        }
+        resp.count = nodes.len().min(MAX_NODES) as u32;
+        let _ = req.send_copy(resp);
+    }
+    stop
+}
+
+fn shutdown(node: &Node<ipc::Service>, nodes: &mut BTreeMap<String, Supervised>) {
+    for n in nodes.values_mut() {
+        if n.child.is_some() {
+            n.state = supervised_state::STOPPING;
+            signal(n.pid, libc::SIGTERM);
+        }
+    }
+    let deadline = Instant::now() + Duration::from_secs(3);
+    loop {
+        let mut alive = false;
+        for n in nodes.values_mut() {
+            if let Some(c) = n.child.as_mut() {
+                match c.try_wait() {
+                    Ok(Some(_)) | Err(_) => {
+                        n.poll_stats();
+                        n.child = None;
+                    }
+                    Ok(None) => alive = true,
+                }
+            }
+        }
+        if !alive {
+            break;
+        }
+        if Instant::now() > deadline {
+            for n in nodes.values_mut() {
+                if let Some(mut c) = n.child.take() {
+                    eprintln!("dexflow: node `{}` did not stop within 3 s; killing it", n.launch.node);
+                    let _ = c.kill();
+                    let _ = c.wait();
+                }
+            }
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    sweep(node);
+}

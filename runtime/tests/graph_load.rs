@@ -1,0 +1,349 @@
+//! Loading graph files: YAML errors and typed-spec errors, each at its exact line and column,
+//! all of them at once.
+
+use std::path::{Path, PathBuf};
+
+use dexflow_runtime::catalog::PathSegment::{self, Index, Key};
+use dexflow_runtime::graph::{Diagnostic, MAX_FILE_BYTES, MissPolicy, load_file, load_str};
+
+fn text(lines: &[&str]) -> String {
+    let mut s = lines.join("\n");
+    s.push('\n');
+    s
+}
+
+fn errors(lines: &[&str]) -> Vec<Diagnostic> {
+    match load_str(Path::new("g.yaml"), &text(lines)) {
+        Ok(_) => panic!("expected errors, the graph loaded:\n{}", text(lines)),
+        Err(e) => e,
+    }
+}
+
+/// The only error, checked for position and message.
+fn single(lines: &[&str], at: (usize, usize), message: &str) -> Diagnostic {
+    let all = errors(lines);
+    assert_eq!(all.len(), 1, "expected one error, got:\n{}", render(&all));
+    let d = all.into_iter().next().unwrap();
+    assert_eq!((d.line, d.col), at, "{d}");
+    assert_eq!(d.message, message, "{d}");
+    d
+}
+
+fn render(all: &[Diagnostic]) -> String {
+    dexflow_runtime::graph::render_diagnostics(all)
+}
+
+fn k(s: &str) -> PathSegment {
+    Key(s.to_owned())
+}
+
+fn fixture(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/graphs").join(name)
+}
+
+#[test]
+fn fixtures_load() {
+    let g = load_file(&fixture("valid_pipeline.yaml")).unwrap();
+    assert_eq!(g.spec.graph, "test-pipeline");
+    let log = &g.spec.nodes["log"];
+    assert_eq!(log.on_miss, MissPolicy::Hold);
+    assert_eq!(log.inputs["value"].queue, Some(4));
+    assert!(!log.inputs["extra"].trigger);
+    assert_eq!(log.config["levels"][1]["threshold"], 0.9);
+    assert_eq!(g.spec.nodes["scale"].config["clamp"]["max"], 1.5);
+    assert_eq!(g.spec.nodes["scale"].inputs["x"].from, "counter/count");
+
+    let h = load_file(&fixture("valid_hosts.yaml")).unwrap();
+    assert_eq!(h.spec.hosts.len(), 2);
+    // The alias copies the anchored config.
+    assert_eq!(h.spec.nodes["double"].config, h.spec.nodes["echo"].config);
+}
+
+#[test]
+fn unknown_node_field_at_its_key_with_accepted_fields() {
+    let d = single(
+        &["graph: g", "nodes:", "  cam:", "    operator: source.counter", "    rate: 5"],
+        (5, 5),
+        "unknown field `rate`",
+    );
+    let help = d.help.as_deref().unwrap();
+    assert!(help.starts_with("did you mean `rate_hz`?"), "{help}");
+    assert!(help.contains("`operator`, `exe`, `host`, `rate_hz`, `deadline_ms`"), "{help}");
+    assert!(
+        d.to_string().starts_with("g.yaml:5:5: error: unknown field `rate`\n  help: did you mean `rate_hz`?"),
+        "{d}"
+    );
+}
+
+#[test]
+fn unknown_top_level_field_and_missing_required_fields() {
+    let all = errors(&["grpah: g", "nodes: {}"]);
+    assert_eq!(all.len(), 2, "{}", render(&all));
+    assert_eq!((all[0].line, all[0].col, all[0].message.as_str()), (1, 1, "missing field `graph`"));
+    assert_eq!((all[1].line, all[1].col, all[1].message.as_str()), (1, 1, "unknown field `grpah`"));
+    assert!(all[1].help.as_deref().unwrap().contains("did you mean `graph`?"));
+
+    let d = single(&["# comment", "graph: g"], (2, 1), "missing field `nodes`");
+    assert!(d.help.unwrap().contains("nodes:"));
+}
+
+#[test]
+fn unknown_input_field_in_map_form() {
+    let d = single(
+        &["graph: g", "nodes:", "  log:", "    operator: sink.log", "    inputs:", "      value: { from: a/b, deadlin_ms: 5 }"],
+        (6, 27),
+        "unknown field `deadlin_ms`",
+    );
+    assert_eq!(
+        d.help.as_deref(),
+        Some("did you mean `deadline_ms`? expected one of `from`, `deadline_ms`, `trigger`, `queue`")
+    );
+}
+
+#[test]
+fn unknown_rt_field() {
+    let d = single(
+        &["graph: g", "nodes:", "  cam:", "    rt: { priority: 5, prio: 3 }"],
+        (4, 24),
+        "unknown field `prio`",
+    );
+    assert_eq!(d.help.as_deref(), Some("did you mean `priority`? expected one of `priority`, `cpu`, `lock_memory`"));
+}
+
+#[test]
+fn wrong_type_at_the_value() {
+    let d = single(
+        &["graph: g", "nodes:", "  cam:", "    rate_hz: fast"],
+        (4, 14),
+        "wrong type for `nodes.cam.rate_hz`: string \"fast\"",
+    );
+    assert_eq!(d.help.as_deref(), Some("expected a number of steps per second, above 0 and at most 10000"));
+}
+
+#[test]
+fn unknown_enum_value() {
+    let d = single(
+        &["graph: g", "nodes:", "  cam:", "    on_miss: sometimes"],
+        (4, 14),
+        "unknown value `sometimes` for `nodes.cam.on_miss`",
+    );
+    assert_eq!(d.help.as_deref(), Some("expected one of `warn`, `hold`, `stop`"));
+}
+
+#[test]
+fn missing_field_at_its_map() {
+    let d = single(
+        &["graph: g", "nodes:", "  log:", "    inputs:", "      x: { deadline_ms: 5 }"],
+        (5, 10),
+        "missing field `from` in `nodes.log.inputs.x`",
+    );
+    assert_eq!(d.help.as_deref(), Some("add `from:`"));
+}
+
+#[test]
+fn errors_in_several_nodes_are_all_reported() {
+    let all = errors(&[
+        "graph: g",
+        "nodes:",
+        "  a:",
+        "    operator: source.counter",
+        "    rate_hz: fast",
+        "    spin: \"yes\"",
+        "  b:",
+        "    operatr: sink.log",
+        "  c: { operator: sink.log, inputs: { value: 5 } }",
+        "  d:",
+        "    operator: transform.scale",
+        "    rt: { priority: 300 }",
+        "    restart: { policy: sometimes }",
+        "color: blue",
+    ]);
+    let got: Vec<(usize, usize, &str)> = all.iter().map(|d| (d.line, d.col, d.message.as_str())).collect();
+    assert_eq!(
+        got,
+        [
+            (5, 14, "wrong type for `nodes.a.rate_hz`: string \"fast\""),
+            (6, 11, "wrong type for `nodes.a.spin`: string \"yes\""),
+            (8, 5, "unknown field `operatr`"),
+            (9, 45, "wrong type for `nodes.c.inputs.value`: integer `5`"),
+            (12, 21, "invalid value for `nodes.d.rt.priority`: integer `300`"),
+            (13, 24, "unknown value `sometimes` for `nodes.d.restart.policy`"),
+            (14, 1, "unknown field `color`"),
+        ],
+        "{}",
+        render(&all)
+    );
+    assert_eq!(all[1].help.as_deref(), Some("expected a boolean"));
+    assert_eq!(all[3].help.as_deref(), Some("expected `node/output` or a map with `from`, `deadline_ms`, `trigger`, `queue`"));
+    assert_eq!(all[4].help.as_deref(), Some("expected an integer from 1 to 99 (SCHED_FIFO priority)"));
+    assert_eq!(all[5].help.as_deref(), Some("expected one of `never`, `on_failure`, `always`"));
+}
+
+#[test]
+fn duplicate_node_ids_inputs_and_keys() {
+    let all = errors(&[
+        "graph: g",
+        "nodes:",
+        "  cam: { operator: source.counter, rate_hz: 1 }",
+        "  log: { operator: sink.log, inputs: { value: cam/count, value: cam/other } }",
+        "  cam: { operator: source.counter, rate_hz: 2, config: { a: 1, a: 2 } }",
+    ]);
+    let got: Vec<(usize, usize, &str)> = all.iter().map(|d| (d.line, d.col, d.message.as_str())).collect();
+    assert_eq!(
+        got,
+        [
+            (4, 58, "duplicate input `value` (first defined at 4:40)"),
+            (5, 3, "duplicate node id `cam` (first defined at 3:3)"),
+            // Inside the dropped duplicate, still a mistake of the text.
+            (5, 64, "duplicate key `a` (first defined at 5:58)"),
+        ],
+        "{}",
+        render(&all)
+    );
+    let all = errors(&["graph: g", "nodes:", "  a: { config: { k: 1, k: 2 } }"]);
+    assert_eq!(all.len(), 1, "{}", render(&all));
+    assert_eq!((all[0].line, all[0].col), (3, 24));
+    assert_eq!(all[0].message, "duplicate key `k` (first defined at 3:18)");
+    assert!(all[0].help.is_some());
+}
+
+#[test]
+fn document_shape_errors() {
+    single(&["graph: g", "nodes: {}", "---", "graph: h"], (3, 1), "a graph file holds one YAML document, this is a second one");
+    single(&["- a", "- b"], (1, 1), "the top level of a graph file must be a map, found a sequence");
+    single(&["just text"], (1, 1), "the top level of a graph file must be a map, found a string");
+    let d = load_str(Path::new("g.yaml"), "").unwrap_err();
+    assert_eq!((d[0].line, d[0].col, d[0].message.as_str()), (1, 1, "the file is empty"));
+    let d = load_str(Path::new("g.yaml"), "# nothing but a comment\n").unwrap_err();
+    assert_eq!(d[0].message, "the file is empty");
+}
+
+#[test]
+fn syntax_errors_have_positions() {
+    let d = errors(&["graph: g", "nodes: { a: [1, 2 }"]);
+    assert_eq!(d.len(), 1);
+    assert_eq!(d[0].line, 2, "{}", d[0]);
+    assert!(d[0].message.starts_with("invalid YAML: "), "{}", d[0]);
+
+    let d = errors(&["graph: g", "nodes:", "\tcam: {}"]);
+    assert!(d[0].help.as_deref().unwrap().contains("tabs"), "{}", d[0]);
+
+    let d = errors(&["graph: g", "nodes: *nowhere"]);
+    assert_eq!(d[0].line, 2, "{}", d[0]);
+    assert!(d[0].help.as_deref().unwrap().contains("anchor"), "{}", d[0]);
+}
+
+#[test]
+fn unsupported_tags() {
+    let d = single(&["graph: g", "nodes: { a: { config: !custom 3 } }"], (2, 23), "unsupported tag `!custom`");
+    assert!(d.help.unwrap().contains("!!str"));
+}
+
+#[test]
+fn non_finite_floats_in_config_are_refused() {
+    single(
+        &["graph: g", "nodes:", "  s:", "    operator: transform.scale", "    config: { factor: .inf }"],
+        (5, 23),
+        "`.inf` cannot be stored here: JSON values have no infinity or NaN",
+    );
+    // In typed fields they load (the checker refuses impossible rates).
+    let g = load_str(Path::new("g.yaml"), "graph: g\nnodes: { s: { rate_hz: .nan } }\n").unwrap();
+    assert!(g.spec.nodes["s"].rate_hz.unwrap().is_nan());
+}
+
+#[test]
+fn core_schema_scalars_and_lenient_strings() {
+    let g = load_str(
+        Path::new("g.yaml"),
+        "graph: 2024\ndescription: yes\nnodes:\n  a: { config: { q: \"12\", h: 0x10, o: 0o10, n: ~, b: True, f: -1.5e1, s: 'true' } }\n",
+    )
+    .unwrap();
+    assert_eq!(g.spec.graph, "2024");
+    assert_eq!(g.spec.description.as_deref(), Some("yes"));
+    assert_eq!(
+        g.spec.nodes["a"].config,
+        serde_json::json!({"q": "12", "h": 16, "o": 8, "n": null, "b": true, "f": -15.0, "s": "true"})
+    );
+    // A quoted boolean is a string, not a boolean.
+    single(&["graph: g", "nodes: { a: { spin: 'true' } }"], (2, 21), "wrong type for `nodes.a.spin`: string \"true\"");
+}
+
+#[test]
+fn positions_for_paths() {
+    let g = load_file(&fixture("valid_pipeline.yaml")).unwrap();
+    let levels = [k("nodes"), k("log"), k("config"), k("levels")];
+    let mut p = levels.to_vec();
+    p.extend([Index(1), k("threshold")]);
+    assert_eq!(g.position(&p), (31, 22));
+    assert_eq!(g.key_position(&p), (31, 11));
+    // Missing: the deepest existing element.
+    assert_eq!(g.position(&[k("nodes"), k("log"), k("host")]), (17, 5));
+    assert_eq!(g.position(&[k("nodes"), k("nobody"), k("host")]), (5, 3));
+    let mut past = levels.to_vec();
+    past.push(Index(9));
+    assert_eq!(g.position(&past), (29, 9));
+    // A string-form input has no `from` key: its value is the position.
+    assert_eq!(g.position(&[k("nodes"), k("scale"), k("inputs"), k("x"), k("from")]), (12, 10));
+}
+
+#[test]
+fn size_cap() {
+    let big = format!("graph: g\nnodes: {{}}\n#{}\n", "x".repeat(MAX_FILE_BYTES));
+    let d = load_str(Path::new("big.yaml"), &big).unwrap_err();
+    assert_eq!(d.len(), 1);
+    assert_eq!(d[0].message, "the graph file is larger than 4 MiB");
+
+    let dir = temp_dir("size");
+    let path = dir.join("big.yaml");
+    std::fs::write(&path, &big).unwrap();
+    let d = load_file(&path).unwrap_err();
+    assert_eq!(d[0].message, "the graph file is larger than 4 MiB");
+    assert_eq!(d[0].file, path);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn unreadable_and_non_utf8_files() {
+    let d = load_file(Path::new("/nonexistent/dexflow/graph.yaml")).unwrap_err();
+    assert_eq!((d[0].line, d[0].col), (1, 1));
+    assert!(d[0].message.starts_with("cannot open the graph file"), "{}", d[0]);
+
+    let dir = temp_dir("utf8");
+    let path = dir.join("bad.yaml");
+    std::fs::write(&path, b"graph: g\nnodes: \xff\n").unwrap();
+    let d = load_file(&path).unwrap_err();
+    assert_eq!((d[0].line, d[0].col, d[0].message.as_str()), (2, 8, "the graph file is not valid UTF-8 text"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn alias_bombs_are_refused() {
+    let mut bomb = String::from("graph: g\nnodes: {}\nrecord:\n  a0: &a0 [x, x, x, x, x, x, x, x, x, x]\n");
+    for i in 1..9 {
+        let refs = vec![format!("*a{}", i - 1); 10].join(", ");
+        bomb.push_str(&format!("  a{i}: &a{i} [{refs}]\n"));
+    }
+    let d = load_str(Path::new("g.yaml"), &bomb).unwrap_err();
+    assert_eq!(d.len(), 1);
+    assert!(d[0].message.contains("more than 500000 values"), "{}", d[0]);
+}
+
+#[test]
+fn deep_nesting_does_not_overflow() {
+    for deep in [
+        "[".repeat(100_000),
+        format!("graph: g\nnodes: {}", "[".repeat(100_000)),
+        format!("graph: g\nnodes: {}", "{a: ".repeat(100_000)),
+        format!("graph: g\nrecord:\n{}", "- ".repeat(100_000)),
+        (0..2000).map(|i| format!("{}k:\n", " ".repeat(i))).collect(),
+    ] {
+        let d = load_str(Path::new("g.yaml"), &deep).unwrap_err();
+        assert!(d[0].message.contains("nested"), "{}", d[0]);
+    }
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("dexflow-graph-load-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
