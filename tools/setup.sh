@@ -20,17 +20,6 @@ if ! "$PYTHON" -m pip --version >/dev/null 2>&1; then
     exit 1
 fi
 
-# Debian's system Python refuses pip installs outside a venv (PEP 668) unless told otherwise.
-PIP_EXTRA=()
-if "$PYTHON" -m pip install --help 2>/dev/null | grep -q -- '--break-system-packages'; then
-    if [ -z "${VIRTUAL_ENV:-}" ]; then
-        PIP_EXTRA+=(--break-system-packages)
-    fi
-fi
-if [ "$(id -u)" = 0 ]; then
-    export PIP_ROOT_USER_ACTION=ignore
-fi
-
 installed_version() {
     # Prints the installed version of pip package $1, or nothing.
     "$PYTHON" -m pip show --disable-pip-version-check "$1" 2>/dev/null | sed -n 's/^Version: //p'
@@ -51,6 +40,15 @@ for entry in "${PACKAGES[@]}"; do
 done
 
 if [ "${#wanted[@]}" -gt 0 ]; then
+    # Debian's system Python refuses pip installs outside a venv (PEP 668) unless told otherwise.
+    PIP_EXTRA=()
+    if [ -z "${VIRTUAL_ENV:-}" ] \
+        && "$PYTHON" -m pip install --help 2>/dev/null | grep -q -- '--break-system-packages'; then
+        PIP_EXTRA+=(--break-system-packages)
+    fi
+    if [ "$(id -u)" = 0 ]; then
+        export PIP_ROOT_USER_ACTION=ignore
+    fi
     log="$(mktemp)"
     if ! "$PYTHON" -m pip install --quiet --disable-pip-version-check "${PIP_EXTRA[@]}" "${wanted[@]}" >"$log" 2>&1; then
         echo "setup.sh: error: pip install ${wanted[*]} failed:" >&2

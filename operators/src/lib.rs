@@ -57,7 +57,11 @@ impl Catalog for Builtins {
     fn kinds(&self) -> Vec<&'static str> {
         kinds()
     }
-    fn describe(&self, kind: &str, config: &serde_json::Value) -> Option<Result<OperatorDescription, ConfigError>> {
+    fn describe(
+        &self,
+        kind: &str,
+        config: &serde_json::Value,
+    ) -> Option<Result<OperatorDescription, ConfigError>> {
         describe_kind(kind, config)
     }
     fn config_schema(&self, kind: &str) -> Option<serde_json::Value> {

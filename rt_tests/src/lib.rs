@@ -7,13 +7,19 @@ use std::time::{Duration, Instant};
 
 /// The workspace root.
 pub fn workspace() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("rt_tests is in the workspace").to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("rt_tests is in the workspace")
+        .to_path_buf()
 }
 
 /// The directory cargo puts binaries in for this test build (`target/debug`).
 pub fn bin_dir() -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
-    exe.parent().and_then(Path::parent).expect("target/<profile>/deps/<test>").to_path_buf()
+    exe.parent()
+        .and_then(Path::parent)
+        .expect("target/<profile>/deps/<test>")
+        .to_path_buf()
 }
 
 /// A workspace binary, built first if needed (`cargo test` builds only the tested package's).
@@ -26,7 +32,10 @@ pub fn binary(package: &str, bin: &str) -> PathBuf {
         .current_dir(workspace())
         .status()
         .expect("run cargo build");
-    assert!(status.success(), "cargo build -p {package} --bin {bin} failed");
+    assert!(
+        status.success(),
+        "cargo build -p {package} --bin {bin} failed"
+    );
     assert!(path.exists(), "{} missing after the build", path.display());
     path
 }
@@ -98,7 +107,10 @@ impl Running {
             .stderr(Stdio::piped())
             .spawn()
             .expect("start dexflow run");
-        Self { child: Some(child), prefix: prefix.to_owned() }
+        Self {
+            child: Some(child),
+            prefix: prefix.to_owned(),
+        }
     }
 
     /// Sends SIGINT and collects the output (at most `timeout`).
@@ -140,7 +152,10 @@ pub fn wait_for<T>(timeout: Duration, what: &str, mut f: impl FnMut() -> Option<
         if let Some(v) = f() {
             return v;
         }
-        assert!(start.elapsed() < timeout, "timed out after {timeout:?} waiting for {what}");
+        assert!(
+            start.elapsed() < timeout,
+            "timed out after {timeout:?} waiting for {what}"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
 }
@@ -173,7 +188,14 @@ pub fn ps(prefix: &str, graph: &str) -> Option<Vec<(String, u32, String, u32)>> 
             .skip(1)
             .filter_map(|l| {
                 let f: Vec<&str> = l.split_whitespace().collect();
-                (f.len() >= 7).then(|| (f[1].to_owned(), f[3].parse().unwrap_or(0), f[4].to_owned(), f[5].parse().unwrap_or(0)))
+                (f.len() >= 7).then(|| {
+                    (
+                        f[1].to_owned(),
+                        f[3].parse().unwrap_or(0),
+                        f[4].to_owned(),
+                        f[5].parse().unwrap_or(0),
+                    )
+                })
             })
             .collect(),
     )
@@ -190,5 +212,9 @@ pub fn graph_file(name: &str, text: &str) -> PathBuf {
 
 /// Stdout and stderr of an output as text.
 pub fn text(o: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
 }

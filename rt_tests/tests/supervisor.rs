@@ -35,22 +35,41 @@ fn a_node_killed_by_sigkill_is_restarted_and_nothing_is_left_in_shm() {
     // SAFETY: killing the relay process the supervisor started.
     unsafe { libc::kill(relay as libc::pid_t, libc::SIGKILL) };
     let rows = wait_for(LONG, "the relay restarted", || {
-        ps(&p, "kill-test").filter(|r| r.iter().any(|n| n.0 == "relay" && n.3 == 1 && n.2 == "running"))
+        ps(&p, "kill-test").filter(|r| {
+            r.iter()
+                .any(|n| n.0 == "relay" && n.3 == 1 && n.2 == "running")
+        })
     });
     let new_pid = rows.iter().find(|r| r.0 == "relay").unwrap().1;
     assert_ne!(new_pid, relay);
     // The restarted relay carries data again: the sink's received count grows.
     let received = |p: &str| -> Option<u64> {
-        let out = dexflow_cmd(p, &["top", "--graph", "kill-test", "--once"], Duration::from_secs(20));
+        let out = dexflow_cmd(
+            p,
+            &["top", "--graph", "kill-test", "--once"],
+            Duration::from_secs(20),
+        );
         let t = String::from_utf8_lossy(&out.stdout).to_string();
-        t.lines().find(|l| l.starts_with("sink.pose")).and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
+        t.lines()
+            .find(|l| l.starts_with("sink.pose"))
+            .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
     };
     let before = wait_for(LONG, "sink figures", || received(&p));
-    wait_for(LONG, "samples after the restart", || received(&p).filter(|n| *n > before + 20));
+    wait_for(LONG, "samples after the restart", || {
+        received(&p).filter(|n| *n > before + 20)
+    });
     let out = run.interrupt(LONG);
     assert!(out.status.success(), "{}", text(&out));
-    assert!(text(&out).contains("was killed by signal 9"), "{}", text(&out));
-    assert_eq!(leftovers(&p), Vec::<String>::new(), "shared memory left behind");
+    assert!(
+        text(&out).contains("was killed by signal 9"),
+        "{}",
+        text(&out)
+    );
+    assert_eq!(
+        leftovers(&p),
+        Vec::<String>::new(),
+        "shared memory left behind"
+    );
 }
 
 #[test]
@@ -95,21 +114,30 @@ nodes:
     let out = Running::start(&p, g.to_str().unwrap(), &[]).wait(LONG);
     let t = text(&out);
     assert!(!out.status.success(), "{t}");
-    assert!(t.contains("node `slow` did not become ready: no heartbeat within 0.5 s"), "{t}");
+    assert!(
+        t.contains("node `slow` did not become ready: no heartbeat within 0.5 s"),
+        "{t}"
+    );
     assert_eq!(leftovers(&p), Vec::<String>::new());
 }
 
 #[test]
 fn a_crashing_node_is_restarted_up_to_its_limit_then_the_graph_stops() {
     let p = prefix("crashloop");
-    let g = graph_file("crashloop", &pipeline("crashloop", "").replace(
-        "operator: diag.pose_relay",
-        "operator: diag.fault\n    config: { crash_at_step: 5 }",
-    ));
+    let g = graph_file(
+        "crashloop",
+        &pipeline("crashloop", "").replace(
+            "operator: diag.pose_relay",
+            "operator: diag.fault\n    config: { crash_at_step: 5 }",
+        ),
+    );
     let out = Running::start(&p, g.to_str().unwrap(), &[]).wait(LONG);
     let t = text(&out);
     assert!(!out.status.success(), "{t}");
-    assert!(t.contains("node `relay` was killed by signal 6 after 3 restarts (max_restarts 3)"), "{t}");
+    assert!(
+        t.contains("node `relay` was killed by signal 6 after 3 restarts (max_restarts 3)"),
+        "{t}"
+    );
     assert_eq!(t.matches("restarting in").count(), 3, "{t}");
     assert_eq!(leftovers(&p), Vec::<String>::new());
 }
@@ -126,22 +154,43 @@ fn topics_echo_hz_and_top_inspect_a_running_graph() {
         ),
     );
     let run = Running::start(&p, g.to_str().unwrap(), &[]);
-    wait_for(LONG, "all nodes running", || ps(&p, "inspect").filter(|r| r.len() == 3 && r.iter().all(|n| n.2 == "running")));
+    wait_for(LONG, "all nodes running", || {
+        ps(&p, "inspect").filter(|r| r.len() == 3 && r.iter().all(|n| n.2 == "running"))
+    });
 
     let out = dexflow_cmd(&p, &["topics", "--graph", "inspect"], LONG);
     let t = text(&out);
-    assert!(t.contains("dexflow/inspect/source/pose") && t.contains("dexflow.Pose.v1"), "{t}");
+    assert!(
+        t.contains("dexflow/inspect/source/pose") && t.contains("dexflow.Pose.v1"),
+        "{t}"
+    );
     assert!(t.contains("dexflow/inspect/relay/pose"), "{t}");
 
-    let out = dexflow_cmd(&p, &["echo", "source/pose", "--graph", "inspect", "-n", "3"], LONG);
+    let out = dexflow_cmd(
+        &p,
+        &["echo", "source/pose", "--graph", "inspect", "-n", "3"],
+        LONG,
+    );
     let t = String::from_utf8_lossy(&out.stdout).to_string();
     assert!(out.status.success(), "{}", text(&out));
-    assert_eq!(t.lines().filter(|l| l.starts_with("Pose {")).count(), 3, "{t}");
+    assert_eq!(
+        t.lines().filter(|l| l.starts_with("Pose {")).count(),
+        3,
+        "{t}"
+    );
     assert!(t.contains("frame_id: \"world\""), "{t}");
 
-    let out = dexflow_cmd(&p, &["hz", "source/pose", "--graph", "inspect", "--for", "2s"], LONG);
+    let out = dexflow_cmd(
+        &p,
+        &["hz", "source/pose", "--graph", "inspect", "--for", "2s"],
+        LONG,
+    );
     let t = String::from_utf8_lossy(&out.stdout).to_string();
-    let hz: f64 = t.split_whitespace().nth(1).and_then(|v| v.parse().ok()).unwrap_or_else(|| panic!("{}", text(&out)));
+    let hz: f64 = t
+        .split_whitespace()
+        .nth(1)
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("{}", text(&out)));
     // The rate comes from the capture stamps of a 100 Hz absolute-time schedule.
     assert!((90.0..110.0).contains(&hz), "{t}");
 
@@ -152,12 +201,23 @@ fn topics_echo_hz_and_top_inspect_a_running_graph() {
     }
     assert!(t.contains("relay.pose") && t.contains("sink.pose"), "{t}");
     let source_row = t.lines().find(|l| l.starts_with("source")).unwrap();
-    let applied = dexflow_runtime::rt::apply(&dexflow_runtime::rt::RtRequest { priority: None, cpu: Some(0), lock_memory: false });
+    let applied = dexflow_runtime::rt::apply(&dexflow_runtime::rt::RtRequest {
+        priority: None,
+        cpu: Some(0),
+        lock_memory: false,
+    });
     if applied.all_applied() {
         // SCHED_FIFO is permitted on this machine (root); otherwise `top` says NO, never fails.
         assert!(source_row.trim_end().ends_with("yes"), "{t}");
     }
-    assert!(t.lines().find(|l| l.starts_with("relay")).unwrap().trim_end().ends_with('-'), "{t}");
+    assert!(
+        t.lines()
+            .find(|l| l.starts_with("relay"))
+            .unwrap()
+            .trim_end()
+            .ends_with('-'),
+        "{t}"
+    );
 
     let out = dexflow_cmd(&p, &["stop", "--graph", "inspect"], LONG);
     assert!(out.status.success(), "{}", text(&out));
@@ -171,8 +231,21 @@ fn an_operator_from_its_own_crate_runs_as_an_external_executable() {
     binary("dexflow-example-operator", "dexflow-example-scale-pose");
     let p = prefix("external");
     let run = Running::start(&p, "graphs/custom_operator.yaml", &[]);
-    wait_for(LONG, "all nodes running", || ps(&p, "custom-operator").filter(|r| r.len() == 3 && r.iter().all(|n| n.2 == "running")));
-    let out = dexflow_cmd(&p, &["echo", "scale/pose", "--graph", "custom-operator", "-n", "1"], LONG);
+    wait_for(LONG, "all nodes running", || {
+        ps(&p, "custom-operator").filter(|r| r.len() == 3 && r.iter().all(|n| n.2 == "running"))
+    });
+    let out = dexflow_cmd(
+        &p,
+        &[
+            "echo",
+            "scale/pose",
+            "--graph",
+            "custom-operator",
+            "-n",
+            "1",
+        ],
+        LONG,
+    );
     let t = String::from_utf8_lossy(&out.stdout).to_string();
     // The source traces a 0.2 m circle; the external operator scales it by 2 about the origin.
     let nums: Vec<f64> = t
@@ -200,9 +273,18 @@ fn check_reports_every_error_with_its_position_and_starts_nothing() {
     let t = text(&out);
     assert_eq!(out.status.code(), Some(1), "{t}");
     let file = g.display().to_string();
-    assert!(t.contains(&format!("{file}:3:")), "rate error at line 3: {t}");
-    assert!(t.contains(&format!("{file}:4:")) && t.contains("diag.pose_relay"), "unknown kind with a suggestion: {t}");
-    assert!(t.contains(&format!("{file}:5:")) && t.contains("nowhere"), "unknown node: {t}");
+    assert!(
+        t.contains(&format!("{file}:3:")),
+        "rate error at line 3: {t}"
+    );
+    assert!(
+        t.contains(&format!("{file}:4:")) && t.contains("diag.pose_relay"),
+        "unknown kind with a suggestion: {t}"
+    );
+    assert!(
+        t.contains(&format!("{file}:5:")) && t.contains("nowhere"),
+        "unknown node: {t}"
+    );
     let out = dexflow_cmd(&p, &["run", g.to_str().unwrap(), "--for", "1s"], LONG);
     assert!(!out.status.success());
     assert!(text(&out).contains("nothing was started"), "{}", text(&out));

@@ -99,8 +99,16 @@ unsafe impl Plain for ControlResponse {}
 pub fn control_port_factory(
     node: &Node<ipc::Service>,
     graph: &str,
-) -> Result<iceoryx2::service::port_factory::request_response::PortFactory<ipc::Service, ControlRequest, (), ControlResponse, ()>, String>
-{
+) -> Result<
+    iceoryx2::service::port_factory::request_response::PortFactory<
+        ipc::Service,
+        ControlRequest,
+        (),
+        ControlResponse,
+        (),
+    >,
+    String,
+> {
     let name = ServiceName::new(&control_service(graph)).map_err(|e| format!("{e:?}"))?;
     node.service_builder(&name)
         .request_response::<ControlRequest, ControlResponse>()
@@ -111,7 +119,12 @@ pub fn control_port_factory(
 }
 
 /// Sends one request to a running graph's supervisor and waits for the answer.
-pub fn request(graph: &str, command: u32, arg: &str, timeout: Duration) -> Result<ControlResponse, String> {
+pub fn request(
+    graph: &str,
+    command: u32,
+    arg: &str,
+    timeout: Duration,
+) -> Result<ControlResponse, String> {
     let config = crate::node_main::iceoryx_config();
     let node = NodeBuilder::new()
         .config(&config)
@@ -123,10 +136,22 @@ pub fn request(graph: &str, command: u32, arg: &str, timeout: Duration) -> Resul
         .service_builder(&name)
         .request_response::<ControlRequest, ControlResponse>()
         .open()
-        .map_err(|_| format!("no running graph `{graph}` (no control service `{}`)", control_service(graph)))?;
-    let client = service.client_builder().create().map_err(|e| format!("{e:?}"))?;
+        .map_err(|_| {
+            format!(
+                "no running graph `{graph}` (no control service `{}`)",
+                control_service(graph)
+            )
+        })?;
+    let client = service
+        .client_builder()
+        .create()
+        .map_err(|e| format!("{e:?}"))?;
     let pending = client
-        .send_copy(ControlRequest { command, reserved: 0, arg: FrameName::new(arg) })
+        .send_copy(ControlRequest {
+            command,
+            reserved: 0,
+            arg: FrameName::new(arg),
+        })
         .map_err(|e| format!("{e:?}"))?;
     let deadline = std::time::Instant::now() + timeout;
     loop {
@@ -134,7 +159,9 @@ pub fn request(graph: &str, command: u32, arg: &str, timeout: Duration) -> Resul
             return Ok(*r.payload());
         }
         if std::time::Instant::now() > deadline {
-            return Err(format!("the supervisor of `{graph}` did not answer within {timeout:?}"));
+            return Err(format!(
+                "the supervisor of `{graph}` did not answer within {timeout:?}"
+            ));
         }
         std::thread::sleep(Duration::from_millis(5));
     }
@@ -146,7 +173,10 @@ pub fn running_graphs() -> Vec<String> {
     let mut graphs = Vec::new();
     let _ = ipc::Service::list(&config, |s| {
         let name = s.static_details.name().to_string();
-        if let Some(g) = name.strip_prefix("dexflow/").and_then(|r| r.strip_suffix("/_control")) {
+        if let Some(g) = name
+            .strip_prefix("dexflow/")
+            .and_then(|r| r.strip_suffix("/_control"))
+        {
             graphs.push(g.to_owned());
         }
         CallbackProgression::Continue

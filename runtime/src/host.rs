@@ -19,7 +19,9 @@ use crate::clock::{self, Periodic, SleepResult, now_ns};
 use crate::graph::MissPolicy;
 use crate::histogram::Histogram;
 use crate::launch::{NodeLaunch, stats_service};
-use crate::operator::{Ctx, InitError, InputMode, InputSlot, Operator, OutputSlot, PortDecl, Step, StepError};
+use crate::operator::{
+    Ctx, InitError, InputMode, InputSlot, Operator, OutputSlot, PortDecl, Step, StepError,
+};
 use crate::port::{EdgeParams, PortError, Transport, event_service};
 use crate::stats::{InputStats, LatencyFigures, MAX_REPORTED_INPUTS, NodeStats, node_state};
 
@@ -122,24 +124,38 @@ pub struct Host<S: Transport, O: Operator> {
 
 impl<S: Transport, O: Operator> core::fmt::Debug for Host<S, O> {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        f.debug_struct("Host").field("node", &self.launch.node).field("kind", &O::KIND).finish()
+        f.debug_struct("Host")
+            .field("node", &self.launch.node)
+            .field("kind", &O::KIND)
+            .finish()
     }
 }
 
 /// Parses a node's config as the operator's config type, naming the failing path.
 pub fn parse_config<O: Operator>(config: &serde_json::Value) -> Result<O::Config, InitError> {
-    let value = if config.is_null() { serde_json::Value::Object(Default::default()) } else { config.clone() };
+    let value = if config.is_null() {
+        serde_json::Value::Object(Default::default())
+    } else {
+        config.clone()
+    };
     serde_path_to_error::deserialize::<_, O::Config>(value).map_err(|e| {
         let path = e
             .path()
             .iter()
             .filter_map(|seg| match seg {
-                serde_path_to_error::Segment::Map { key } => Some(crate::catalog::PathSegment::Key(key.clone())),
-                serde_path_to_error::Segment::Seq { index } => Some(crate::catalog::PathSegment::Index(*index)),
+                serde_path_to_error::Segment::Map { key } => {
+                    Some(crate::catalog::PathSegment::Key(key.clone()))
+                }
+                serde_path_to_error::Segment::Seq { index } => {
+                    Some(crate::catalog::PathSegment::Index(*index))
+                }
                 _ => None,
             })
             .collect();
-        InitError::Config { path, message: e.into_inner().to_string() }
+        InitError::Config {
+            path,
+            message: e.into_inner().to_string(),
+        }
     })
 }
 
@@ -151,7 +167,11 @@ pub fn describe<O: Operator>(
     let mut decl = PortDecl::new();
     O::new(cfg, &mut decl).map_err(InitError::into_config_error)?;
     let (inputs, outputs) = decl.infos();
-    Ok(crate::catalog::OperatorDescription { inputs, outputs, state_version: O::STATE_VERSION })
+    Ok(crate::catalog::OperatorDescription {
+        inputs,
+        outputs,
+        state_version: O::STATE_VERSION,
+    })
 }
 
 impl<S: Transport, O: Operator> Host<S, O>
@@ -159,10 +179,17 @@ where
     Listener<S>: SynchronousMultiplexing,
 {
     /// Creates the node, the operator and its ports, and starts the operator.
-    pub fn launch(launch: NodeLaunch, config: &iceoryx2::config::Config) -> Result<Self, HostError> {
+    pub fn launch(
+        launch: NodeLaunch,
+        config: &iceoryx2::config::Config,
+    ) -> Result<Self, HostError> {
         let name = launch.node.clone();
-        let transport = |e: &dyn core::fmt::Debug| HostError::Transport { node: name.clone(), message: format!("{e:?}") };
-        let node_name = NodeName::new(&format!("{}/{}", launch.graph, launch.node)).map_err(|e| transport(&e))?;
+        let transport = |e: &dyn core::fmt::Debug| HostError::Transport {
+            node: name.clone(),
+            message: format!("{e:?}"),
+        };
+        let node_name = NodeName::new(&format!("{}/{}", launch.graph, launch.node))
+            .map_err(|e| transport(&e))?;
         let node = NodeBuilder::new()
             .name(&node_name)
             .config(config)
@@ -170,15 +197,24 @@ where
             .create::<S>()
             .map_err(|e| transport(&e))?;
 
-        let cfg = parse_config::<O>(&launch.config).map_err(|source| HostError::Init { node: name.clone(), source })?;
+        let cfg = parse_config::<O>(&launch.config).map_err(|source| HostError::Init {
+            node: name.clone(),
+            source,
+        })?;
         let mut decl = PortDecl::new();
-        let mut operator = O::new(cfg, &mut decl).map_err(|source| HostError::Init { node: name.clone(), source })?;
+        let mut operator = O::new(cfg, &mut decl).map_err(|source| HostError::Init {
+            node: name.clone(),
+            source,
+        })?;
 
         for port in launch.inputs.keys() {
             if !decl.inputs.iter().any(|d| &d.name == port) {
                 return Err(HostError::Wiring {
                     node: name,
-                    message: format!("the graph connects input `{port}`, which `{}` does not declare", O::KIND),
+                    message: format!(
+                        "the graph connects input `{port}`, which `{}` does not declare",
+                        O::KIND
+                    ),
                 });
             }
         }
@@ -187,14 +223,28 @@ where
         for d in &decl.inputs {
             let l = launch.inputs.get(&d.name);
             if l.is_none() && d.required {
-                return Err(HostError::Wiring { node: name, message: format!("required input `{}` is not connected", d.name) });
+                return Err(HostError::Wiring {
+                    node: name,
+                    message: format!("required input `{}` is not connected", d.name),
+                });
             }
             let port = match l {
                 Some(l) => {
                     let mut edge = l.edge.clone();
                     edge.buffer = l.queue.max(1).min(edge.buffer);
-                    let p = S::open_input(d.kind.as_ref(), &node, &EdgeParams { buffer: l.edge.buffer, ..edge })
-                        .map_err(|source| HostError::Port { node: name.clone(), port: d.name.clone(), source })?;
+                    let p = S::open_input(
+                        d.kind.as_ref(),
+                        &node,
+                        &EdgeParams {
+                            buffer: l.edge.buffer,
+                            ..edge
+                        },
+                    )
+                    .map_err(|source| HostError::Port {
+                        node: name.clone(),
+                        port: d.name.clone(),
+                        source,
+                    })?;
                     Some(RefCell::new(p))
                 }
                 None => None,
@@ -213,22 +263,37 @@ where
                 deadline_ns: l.and_then(|l| l.deadline_ns),
                 trigger: l.is_some_and(|l| l.trigger),
                 required: d.required,
-                stats: InputStats { name: FrameName::new(&d.name), ..Default::default() },
+                stats: InputStats {
+                    name: FrameName::new(&d.name),
+                    ..Default::default()
+                },
                 edge: l.map(|l| l.edge.clone()),
             });
         }
         let mut outputs = Vec::new();
         for d in &decl.outputs {
-            let edge = launch.outputs.get(&d.name).ok_or_else(|| HostError::Wiring {
-                node: name.clone(),
-                message: format!("output `{}` has no service in the launch plan", d.name),
-            })?;
-            let p = S::open_output(d.kind.as_ref(), &node, edge)
-                .map_err(|source| HostError::Port { node: name.clone(), port: d.name.clone(), source })?;
-            outputs.push(OutputSlot { port: RefCell::new(p), seq: Cell::new(0), failures: Cell::new(0) });
+            let edge = launch
+                .outputs
+                .get(&d.name)
+                .ok_or_else(|| HostError::Wiring {
+                    node: name.clone(),
+                    message: format!("output `{}` has no service in the launch plan", d.name),
+                })?;
+            let p =
+                S::open_output(d.kind.as_ref(), &node, edge).map_err(|source| HostError::Port {
+                    node: name.clone(),
+                    port: d.name.clone(),
+                    source,
+                })?;
+            outputs.push(OutputSlot {
+                port: RefCell::new(p),
+                seq: Cell::new(0),
+                failures: Cell::new(0),
+            });
         }
 
-        let stats_name = ServiceName::new(&stats_service(&launch.graph, &launch.node)).map_err(|e| transport(&e))?;
+        let stats_name = ServiceName::new(&stats_service(&launch.graph, &launch.node))
+            .map_err(|e| transport(&e))?;
         let stats_publisher = node
             .service_builder(&stats_name)
             .publish_subscribe::<NodeStats>()
@@ -243,7 +308,10 @@ where
             .create()
             .map_err(|e| transport(&e))?;
 
-        operator.start().map_err(|source| HostError::Init { node: name.clone(), source })?;
+        operator.start().map_err(|source| HostError::Init {
+            node: name.clone(),
+            source,
+        })?;
         let mut stats: NodeStats = dexflow_schemas::zeroed();
         stats.node = FrameName::new(&launch.node);
         stats.pid = std::process::id();
@@ -291,7 +359,9 @@ where
         let mut triggered = false;
         for (slot, info) in self.inputs.iter().zip(self.info.iter_mut()) {
             slot.fresh.set(false);
-            let Some(cell) = slot.port.as_ref() else { continue };
+            let Some(cell) = slot.port.as_ref() else {
+                continue;
+            };
             if slot.mode == InputMode::Latest {
                 let mut port = cell.borrow_mut();
                 let mut got = 0u64;
@@ -321,7 +391,11 @@ where
                 triggered |= info.trigger;
             }
             if let Some(d) = info.deadline_ns {
-                let since = if slot.last_rx_ns.get() == 0 { self.started_ns } else { slot.last_rx_ns.get() };
+                let since = if slot.last_rx_ns.get() == 0 {
+                    self.started_ns
+                } else {
+                    slot.last_rx_ns.get()
+                };
                 let stale = now.saturating_sub(since) > d;
                 if stale && !slot.stale.get() {
                     info.stats.misses += 1;
@@ -335,7 +409,12 @@ where
     /// One step at `now`: receive, apply input deadlines and the miss policy, step the operator.
     pub fn step_at(&mut self, now: u64) -> Result<Step, HostError> {
         self.receive(now);
-        if let Some(i) = self.info.iter().zip(&self.inputs).position(|(i, s)| i.required && s.stale.get()) {
+        if let Some(i) = self
+            .info
+            .iter()
+            .zip(&self.inputs)
+            .position(|(i, s)| i.required && s.stale.get())
+        {
             match self.launch.on_miss {
                 MissPolicy::Warn => {}
                 MissPolicy::Hold => {
@@ -345,13 +424,22 @@ where
                 MissPolicy::Stop => {
                     return Err(HostError::MissStop {
                         node: self.launch.node.clone(),
-                        what: format!("input `{}` had no data within its deadline", self.info[i].name),
+                        what: format!(
+                            "input `{}` had no data within its deadline",
+                            self.info[i].name
+                        ),
                     });
                 }
             }
         }
         let t0 = now_ns();
-        let mut ctx = Ctx { now_ns: now, tick: self.steps, inputs: &self.inputs, outputs: &self.outputs, origin_ns: Cell::new(u64::MAX) };
+        let mut ctx = Ctx {
+            now_ns: now,
+            tick: self.steps,
+            inputs: &self.inputs,
+            outputs: &self.outputs,
+            origin_ns: Cell::new(u64::MAX),
+        };
         let r = self.operator.step(&mut ctx);
         let took = now_ns().saturating_sub(t0);
         self.step_ns.record(took);
@@ -361,7 +449,10 @@ where
         if self.launch.rate_hz.is_some() && self.launch.deadline_ns.is_some_and(|d| took > d) {
             self.stats.misses += 1;
             if self.launch.on_miss == MissPolicy::Stop {
-                return Err(HostError::MissStop { node: self.launch.node.clone(), what: format!("a step took {took} ns") });
+                return Err(HostError::MissStop {
+                    node: self.launch.node.clone(),
+                    what: format!("a step took {took} ns"),
+                });
             }
         }
         match r {
@@ -369,7 +460,10 @@ where
             Err(e) => {
                 self.stats.step_errors += 1;
                 if self.launch.on_miss == MissPolicy::Stop {
-                    Err(HostError::Step { node: self.launch.node.clone(), source: e })
+                    Err(HostError::Step {
+                        node: self.launch.node.clone(),
+                        source: e,
+                    })
                 } else {
                     Ok(Step::Continue)
                 }
@@ -402,7 +496,12 @@ where
         self.next_housekeeping_ns = now + HOUSEKEEPING_NS;
         self.operator.housekeeping();
         let mut s = self.stats();
-        s.header = Header { seq: self.steps, capture_ns: now, origin_ns: now, publish_ns: now_ns() };
+        s.header = Header {
+            seq: self.steps,
+            capture_ns: now,
+            origin_ns: now,
+            publish_ns: now_ns(),
+        };
         let _ = self.stats_publisher.send_copy(s);
     }
 
@@ -421,8 +520,10 @@ where
     }
 
     fn run_periodic(&mut self, rate: f64, stop: &AtomicBool) -> Result<RunEnd, HostError> {
-        let mut schedule = Periodic::from_rate(now_ns(), rate)
-            .map_err(|e| HostError::Wiring { node: self.launch.node.clone(), message: e.to_string() })?;
+        let mut schedule = Periodic::from_rate(now_ns(), rate).map_err(|e| HostError::Wiring {
+            node: self.launch.node.clone(),
+            message: e.to_string(),
+        })?;
         loop {
             let tick = schedule.advance(now_ns());
             self.stats.skipped_ticks += tick.skipped;
@@ -451,11 +552,20 @@ where
     fn trigger_listeners(&self) -> Result<Vec<Listener<S>>, HostError> {
         let mut listeners = Vec::new();
         for info in &self.info {
-            let (true, Some(edge)) = (info.trigger, info.edge.as_ref()) else { continue };
-            let transport = |e: &dyn core::fmt::Debug| HostError::Transport { node: self.launch.node.clone(), message: format!("{e:?}") };
+            let (true, Some(edge)) = (info.trigger, info.edge.as_ref()) else {
+                continue;
+            };
+            let transport = |e: &dyn core::fmt::Debug| HostError::Transport {
+                node: self.launch.node.clone(),
+                message: format!("{e:?}"),
+            };
             let name = ServiceName::new(&edge.service).map_err(|e| transport(&e))?;
             let l = event_service(&self.node, &name, edge)
-                .map_err(|source| HostError::Port { node: self.launch.node.clone(), port: info.name.clone(), source })?
+                .map_err(|source| HostError::Port {
+                    node: self.launch.node.clone(),
+                    port: info.name.clone(),
+                    source,
+                })?
                 .listener_builder()
                 .create()
                 .map_err(|e| transport(&e))?;
@@ -473,7 +583,10 @@ where
                 if self.launch.on_miss == MissPolicy::Stop {
                     return Err(HostError::MissStop {
                         node: self.launch.node.clone(),
-                        what: format!("no input for {} ms", now.saturating_sub(self.last_step_ns) / 1_000_000),
+                        what: format!(
+                            "no input for {} ms",
+                            now.saturating_sub(self.last_step_ns) / 1_000_000
+                        ),
                     });
                 }
             }
@@ -486,13 +599,20 @@ where
         let waitset = WaitSetBuilder::new()
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<S>()
-            .map_err(|e| HostError::Transport { node: self.launch.node.clone(), message: format!("{e:?}") })?;
-        let mut guards = Vec::new();
-        for l in &listeners {
-            guards.push(waitset.attach_notification(l).map_err(|e| HostError::Transport {
+            .map_err(|e| HostError::Transport {
                 node: self.launch.node.clone(),
                 message: format!("{e:?}"),
-            })?);
+            })?;
+        let mut guards = Vec::new();
+        for l in &listeners {
+            guards.push(
+                waitset
+                    .attach_notification(l)
+                    .map_err(|e| HostError::Transport {
+                        node: self.launch.node.clone(),
+                        message: format!("{e:?}"),
+                    })?,
+            );
         }
         // Samples that arrived before the listeners existed (history) get a first step.
         let mut pending = true;
@@ -526,7 +646,10 @@ where
                     },
                     Duration::from_nanos(timeout),
                 )
-                .map_err(|e| HostError::Transport { node: self.launch.node.clone(), message: format!("{e:?}") })?;
+                .map_err(|e| HostError::Transport {
+                    node: self.launch.node.clone(),
+                    message: format!("{e:?}"),
+                })?;
             pending = woke;
         }
     }
@@ -536,11 +659,9 @@ where
             if stop.load(Ordering::Relaxed) {
                 return Ok(RunEnd::Stopped);
             }
-            let any = self
-                .inputs
-                .iter()
-                .zip(&self.info)
-                .any(|(s, i)| i.trigger && s.port.as_ref().is_some_and(|p| p.borrow().has_samples()));
+            let any = self.inputs.iter().zip(&self.info).any(|(s, i)| {
+                i.trigger && s.port.as_ref().is_some_and(|p| p.borrow().has_samples())
+            });
             let now = now_ns();
             if any && self.step_at(now)? == Step::Done {
                 return Ok(RunEnd::Done);
@@ -553,6 +674,10 @@ where
 
     /// Names and figures of the inputs, for reports.
     pub fn input_figures(&self) -> BTreeMap<String, LatencyFigures> {
-        self.info.iter().zip(&self.inputs).map(|(i, s)| (i.name.clone(), LatencyFigures::of(&s.latency.borrow()))).collect()
+        self.info
+            .iter()
+            .zip(&self.inputs)
+            .map(|(i, s)| (i.name.clone(), LatencyFigures::of(&s.latency.borrow())))
+            .collect()
     }
 }

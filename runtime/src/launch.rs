@@ -111,7 +111,11 @@ pub fn plan(g: &CheckedGraph) -> BTreeMap<String, NodeLaunch> {
                 .max()
                 .unwrap_or(DEFAULT_QUEUE);
             // Big payloads get small buffers: shared memory is sized for the maxima.
-            let buffer = if slice { largest_queue.max(DEFAULT_QUEUE) } else { largest_queue.max(MAX_FIXED_QUEUE) };
+            let buffer = if slice {
+                largest_queue.max(DEFAULT_QUEUE)
+            } else {
+                largest_queue.max(MAX_FIXED_QUEUE)
+            };
             edges.insert(
                 (id.clone(), out.name.clone()),
                 EdgeParams {
@@ -129,8 +133,12 @@ pub fn plan(g: &CheckedGraph) -> BTreeMap<String, NodeLaunch> {
         let checked = &g.nodes[id];
         let mut inputs = BTreeMap::new();
         for (port, input) in &spec.inputs {
-            let Some((src, out)) = input.source() else { continue };
-            let Some(edge) = edges.get(&(src.to_owned(), out.to_owned())) else { continue };
+            let Some((src, out)) = input.source() else {
+                continue;
+            };
+            let Some(edge) = edges.get(&(src.to_owned(), out.to_owned())) else {
+                continue;
+            };
             inputs.insert(
                 port.clone(),
                 InputLaunch {
@@ -146,15 +154,26 @@ pub fn plan(g: &CheckedGraph) -> BTreeMap<String, NodeLaunch> {
             .description
             .outputs
             .iter()
-            .filter_map(|o| edges.get(&(id.clone(), o.name.clone())).map(|e| (o.name.clone(), e.clone())))
+            .filter_map(|o| {
+                edges
+                    .get(&(id.clone(), o.name.clone()))
+                    .map(|e| (o.name.clone(), e.clone()))
+            })
             .collect();
-        let deadline_ns = spec.deadline_ms.map(ms_to_ns).or_else(|| spec.rate_hz.map(|r| (1e9 / r) as u64));
+        let deadline_ns = spec
+            .deadline_ms
+            .map(ms_to_ns)
+            .or_else(|| spec.rate_hz.map(|r| (1e9 / r) as u64));
         plan.insert(
             id.clone(),
             NodeLaunch {
                 graph: graph.clone(),
                 node: id.clone(),
-                operator: spec.operator.clone().or_else(|| spec.exe.clone()).unwrap_or_default(),
+                operator: spec
+                    .operator
+                    .clone()
+                    .or_else(|| spec.exe.clone())
+                    .unwrap_or_default(),
                 exe: checked.exe.as_ref().map(|p| p.display().to_string()),
                 config: spec.config.clone(),
                 inputs,

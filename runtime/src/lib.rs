@@ -4,14 +4,14 @@
 
 pub mod catalog;
 pub mod clock;
+pub mod control;
 pub mod graph;
 pub mod histogram;
 pub mod host;
 pub mod launch;
+pub mod node_main;
 pub mod operator;
 pub mod port;
 pub mod rt;
 pub mod stats;
-pub mod control;
-pub mod node_main;
 pub mod supervisor;

@@ -49,10 +49,10 @@ pub fn install_stop_handlers() {
 /// [`PREFIX_ENV`] when set (isolates concurrent graphs and tests).
 pub fn iceoryx_config() -> iceoryx2::config::Config {
     let mut config = iceoryx2::config::Config::global_config().clone();
-    if let Ok(prefix) = std::env::var(PREFIX_ENV) {
-        if let Ok(p) = FileName::new(prefix.as_bytes()) {
-            config.global.prefix = p;
-        }
+    if let Ok(prefix) = std::env::var(PREFIX_ENV)
+        && let Ok(p) = FileName::new(prefix.as_bytes())
+    {
+        config.global.prefix = p;
     }
     config
 }
@@ -107,7 +107,11 @@ pub fn run_node<O: Operator>(launch: NodeLaunch) -> i32 {
     install_stop_handlers();
     quiet_iceoryx();
     let who = format!("{}/{}", launch.graph, launch.node);
-    let req = RtRequest { priority: launch.rt.priority, cpu: launch.rt.cpu, lock_memory: launch.rt.lock_memory };
+    let req = RtRequest {
+        priority: launch.rt.priority,
+        cpu: launch.rt.cpu,
+        lock_memory: launch.rt.lock_memory,
+    };
     let asked = req.priority.is_some() || req.cpu.is_some() || req.lock_memory;
     let report = asked.then(|| rt::apply(&req));
     if let Some(r) = &report {

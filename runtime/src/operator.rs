@@ -112,13 +112,19 @@ pub enum InitError {
 impl InitError {
     /// A config error at a top-level field of the config.
     pub fn config(field: &str, message: impl Into<String>) -> Self {
-        InitError::Config { path: vec![PathSegment::Key(field.to_owned())], message: message.into() }
+        InitError::Config {
+            path: vec![PathSegment::Key(field.to_owned())],
+            message: message.into(),
+        }
     }
     /// As a [`ConfigError`] for the checker.
     pub fn into_config_error(self) -> ConfigError {
         match self {
             InitError::Config { path, message } => ConfigError { path, message },
-            InitError::Other(message) => ConfigError { path: vec![], message },
+            InitError::Other(message) => ConfigError {
+                path: vec![],
+                message,
+            },
         }
     }
 }
@@ -169,7 +175,10 @@ pub struct PortDecl {
 impl core::fmt::Debug for PortDecl {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         let (i, o) = self.infos();
-        f.debug_struct("PortDecl").field("inputs", &i).field("outputs", &o).finish()
+        f.debug_struct("PortDecl")
+            .field("inputs", &i)
+            .field("outputs", &o)
+            .finish()
     }
 }
 
@@ -210,50 +219,116 @@ impl PortDecl {
         Self::default()
     }
 
-    fn add_input(&mut self, name: &str, kind: Box<dyn PortKind>, required: bool, mode: InputMode) -> u16 {
-        self.inputs.push(DeclaredInput { name: name.to_owned(), kind, required, mode });
+    fn add_input(
+        &mut self,
+        name: &str,
+        kind: Box<dyn PortKind>,
+        required: bool,
+        mode: InputMode,
+    ) -> u16 {
+        self.inputs.push(DeclaredInput {
+            name: name.to_owned(),
+            kind,
+            required,
+            mode,
+        });
         (self.inputs.len() - 1) as u16
     }
 
-    fn add_output(&mut self, name: &str, kind: Box<dyn PortKind>, max_slice_len: Option<usize>) -> u16 {
-        self.outputs.push(DeclaredOutput { name: name.to_owned(), kind, max_slice_len });
+    fn add_output(
+        &mut self,
+        name: &str,
+        kind: Box<dyn PortKind>,
+        max_slice_len: Option<usize>,
+    ) -> u16 {
+        self.outputs.push(DeclaredOutput {
+            name: name.to_owned(),
+            kind,
+            max_slice_len,
+        });
         (self.outputs.len() - 1) as u16
     }
 
     /// A required input read as its latest value.
     pub fn input<M: Message>(&mut self, name: &str) -> Input<M> {
-        let index = self.add_input(name, Box::new(FixedKind::<M>::new()), true, InputMode::Latest);
-        Input { index, _m: PhantomData }
+        let index = self.add_input(
+            name,
+            Box::new(FixedKind::<M>::new()),
+            true,
+            InputMode::Latest,
+        );
+        Input {
+            index,
+            _m: PhantomData,
+        }
     }
     /// An input that may be left unconnected.
     pub fn optional_input<M: Message>(&mut self, name: &str) -> Input<M> {
-        let index = self.add_input(name, Box::new(FixedKind::<M>::new()), false, InputMode::Latest);
-        Input { index, _m: PhantomData }
+        let index = self.add_input(
+            name,
+            Box::new(FixedKind::<M>::new()),
+            false,
+            InputMode::Latest,
+        );
+        Input {
+            index,
+            _m: PhantomData,
+        }
     }
     /// A required input whose every sample the operator takes with [`Ctx::for_each`].
     pub fn queued_input<M: Message>(&mut self, name: &str) -> QueuedInput<M> {
-        let index = self.add_input(name, Box::new(FixedKind::<M>::new()), true, InputMode::Queued);
-        QueuedInput { index, _m: PhantomData }
+        let index = self.add_input(
+            name,
+            Box::new(FixedKind::<M>::new()),
+            true,
+            InputMode::Queued,
+        );
+        QueuedInput {
+            index,
+            _m: PhantomData,
+        }
     }
     /// A required slice input read as its latest value.
     pub fn slice_input<M: SliceMessage>(&mut self, name: &str) -> SliceInput<M> {
-        let index = self.add_input(name, Box::new(SliceKind::<M>::new()), true, InputMode::Latest);
-        SliceInput { index, _m: PhantomData }
+        let index = self.add_input(
+            name,
+            Box::new(SliceKind::<M>::new()),
+            true,
+            InputMode::Latest,
+        );
+        SliceInput {
+            index,
+            _m: PhantomData,
+        }
     }
     /// A slice input that may be left unconnected.
     pub fn optional_slice_input<M: SliceMessage>(&mut self, name: &str) -> SliceInput<M> {
-        let index = self.add_input(name, Box::new(SliceKind::<M>::new()), false, InputMode::Latest);
-        SliceInput { index, _m: PhantomData }
+        let index = self.add_input(
+            name,
+            Box::new(SliceKind::<M>::new()),
+            false,
+            InputMode::Latest,
+        );
+        SliceInput {
+            index,
+            _m: PhantomData,
+        }
     }
     /// A fixed-size output.
     pub fn output<M: Message>(&mut self, name: &str) -> Output<M> {
         let index = self.add_output(name, Box::new(FixedKind::<M>::new()), None);
-        Output { index, _m: PhantomData }
+        Output {
+            index,
+            _m: PhantomData,
+        }
     }
     /// A slice output holding at most `max_len` elements per sample.
     pub fn slice_output<M: SliceMessage>(&mut self, name: &str, max_len: usize) -> SliceOutput<M> {
         let index = self.add_output(name, Box::new(SliceKind::<M>::new()), Some(max_len));
-        SliceOutput { index, _m: PhantomData }
+        SliceOutput {
+            index,
+            _m: PhantomData,
+        }
     }
 
     /// The declared ports as the checker sees them.
@@ -327,7 +402,10 @@ pub struct Ctx<'a> {
 
 impl core::fmt::Debug for Ctx<'_> {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        f.debug_struct("Ctx").field("now_ns", &self.now_ns).field("tick", &self.tick).finish()
+        f.debug_struct("Ctx")
+            .field("now_ns", &self.now_ns)
+            .field("tick", &self.tick)
+            .finish()
     }
 }
 
@@ -342,7 +420,11 @@ impl<'a> Ctx<'a> {
     }
 
     fn note_origin(&self, h: &Header) {
-        let o = if h.origin_ns != 0 { h.origin_ns } else { h.capture_ns };
+        let o = if h.origin_ns != 0 {
+            h.origin_ns
+        } else {
+            h.capture_ns
+        };
         if o != 0 && o < self.origin_ns.get() {
             self.origin_ns.set(o);
         }
@@ -369,11 +451,18 @@ impl<'a> Ctx<'a> {
     /// The latest sample only if it arrived since the last step.
     pub fn fresh<M: Message>(&self, i: &Input<M>) -> Option<&'a M> {
         let slot = self.inputs.get(i.index as usize)?;
-        if slot.fresh.get() { self.input(i) } else { None }
+        if slot.fresh.get() {
+            self.input(i)
+        } else {
+            None
+        }
     }
 
     /// The latest slice sample: its header and elements.
-    pub fn slice<M: SliceMessage>(&self, i: &SliceInput<M>) -> Option<(&'a M::Header, &'a [M::Element])> {
+    pub fn slice<M: SliceMessage>(
+        &self,
+        i: &SliceInput<M>,
+    ) -> Option<(&'a M::Header, &'a [M::Element])> {
         let raw = self.held(i.index)?;
         // SAFETY: as in `input`, with the port opened as `SliceKind<M>`.
         let (h, e) = unsafe {
@@ -387,16 +476,29 @@ impl<'a> Ctx<'a> {
     }
 
     /// The latest slice sample only if it arrived since the last step.
-    pub fn fresh_slice<M: SliceMessage>(&self, i: &SliceInput<M>) -> Option<(&'a M::Header, &'a [M::Element])> {
+    pub fn fresh_slice<M: SliceMessage>(
+        &self,
+        i: &SliceInput<M>,
+    ) -> Option<(&'a M::Header, &'a [M::Element])> {
         let slot = self.inputs.get(i.index as usize)?;
-        if slot.fresh.get() { self.slice(i) } else { None }
+        if slot.fresh.get() {
+            self.slice(i)
+        } else {
+            None
+        }
     }
 
     /// Takes every pending sample of a queued input, oldest first. Returns how many.
     pub fn for_each<M: Message>(&self, i: &QueuedInput<M>, mut f: impl FnMut(&M)) -> usize {
-        let Some(slot) = self.inputs.get(i.index as usize) else { return 0 };
-        let Some(cell) = slot.port.as_ref() else { return 0 };
-        let Ok(mut port) = cell.try_borrow_mut() else { return 0 };
+        let Some(slot) = self.inputs.get(i.index as usize) else {
+            return 0;
+        };
+        let Some(cell) = slot.port.as_ref() else {
+            return 0;
+        };
+        let Ok(mut port) = cell.try_borrow_mut() else {
+            return 0;
+        };
         let mut n = 0;
         let now = crate::clock::now_ns();
         while let Ok(true) = port.receive_one() {
@@ -418,17 +520,23 @@ impl<'a> Ctx<'a> {
 
     /// Whether the input has had no sample within its deadline (or none at all yet).
     pub fn is_stale<M>(&self, i: &Input<M>) -> bool {
-        self.inputs.get(i.index as usize).is_none_or(|s| s.stale.get() || s.last_rx_ns.get() == 0)
+        self.inputs
+            .get(i.index as usize)
+            .is_none_or(|s| s.stale.get() || s.last_rx_ns.get() == 0)
     }
 
     /// Whether a slice input is stale (see [`Ctx::is_stale`]).
     pub fn is_slice_stale<M>(&self, i: &SliceInput<M>) -> bool {
-        self.inputs.get(i.index as usize).is_none_or(|s| s.stale.get() || s.last_rx_ns.get() == 0)
+        self.inputs
+            .get(i.index as usize)
+            .is_none_or(|s| s.stale.get() || s.last_rx_ns.get() == 0)
     }
 
     /// Whether an optional input is connected in the graph.
     pub fn is_connected<M>(&self, i: &Input<M>) -> bool {
-        self.inputs.get(i.index as usize).is_some_and(|s| s.port.is_some())
+        self.inputs
+            .get(i.index as usize)
+            .is_some_and(|s| s.port.is_some())
     }
 
     fn stamp(&self, h: &mut Header, seq: u64) {
@@ -444,8 +552,14 @@ impl<'a> Ctx<'a> {
     /// Publishes a fixed-size message. The host sets `seq` and the publish stamp; a zero capture
     /// stamp becomes the step time, a zero origin the oldest origin of the inputs read.
     pub fn send<M: Message>(&self, o: &Output<M>, msg: &M) -> Result<(), StepError> {
-        let slot = self.outputs.get(o.index as usize).ok_or(StepError::Send(o.index))?;
-        let mut port = slot.port.try_borrow_mut().map_err(|_| StepError::Send(o.index))?;
+        let slot = self
+            .outputs
+            .get(o.index as usize)
+            .ok_or(StepError::Send(o.index))?;
+        let mut port = slot
+            .port
+            .try_borrow_mut()
+            .map_err(|_| StepError::Send(o.index))?;
         let seq = slot.seq.get();
         let r = port.send(
             1,
@@ -466,8 +580,14 @@ impl<'a> Ctx<'a> {
         len: usize,
         fill: impl FnOnce(&mut M::Header, &mut [M::Element]),
     ) -> Result<(), StepError> {
-        let slot = self.outputs.get(o.index as usize).ok_or(StepError::Send(o.index))?;
-        let mut port = slot.port.try_borrow_mut().map_err(|_| StepError::Send(o.index))?;
+        let slot = self
+            .outputs
+            .get(o.index as usize)
+            .ok_or(StepError::Send(o.index))?;
+        let mut port = slot
+            .port
+            .try_borrow_mut()
+            .map_err(|_| StepError::Send(o.index))?;
         let seq = slot.seq.get();
         let mut fill = Some(fill);
         let r = port.send(
@@ -476,7 +596,10 @@ impl<'a> Ctx<'a> {
                 // SAFETY: `uh` is the zeroed user header and `elems` the `n` loaned elements of an
                 // `M` slice port.
                 let (h, e) = unsafe {
-                    (&mut *(uh as *mut M::Header), core::slice::from_raw_parts_mut(elems as *mut M::Element, n))
+                    (
+                        &mut *(uh as *mut M::Header),
+                        core::slice::from_raw_parts_mut(elems as *mut M::Element, n),
+                    )
                 };
                 if let Some(f) = fill.take() {
                     f(h, e);
@@ -487,7 +610,12 @@ impl<'a> Ctx<'a> {
         self.finish_send(slot, o.index, r)
     }
 
-    fn finish_send(&self, slot: &OutputSlot, index: u16, r: Result<(), SendFailure>) -> Result<(), StepError> {
+    fn finish_send(
+        &self,
+        slot: &OutputSlot,
+        index: u16,
+        r: Result<(), SendFailure>,
+    ) -> Result<(), StepError> {
         match r {
             Ok(()) => {
                 slot.seq.set(slot.seq.get() + 1);

@@ -230,11 +230,18 @@ fn service_name(p: &EdgeParams) -> Result<ServiceName, PortError> {
 }
 
 fn open_err(p: &EdgeParams, what: &'static str, e: impl Debug) -> PortError {
-    PortError::Open { service: p.service.clone(), what, reason: format!("{e:?}") }
+    PortError::Open {
+        service: p.service.clone(),
+        what,
+        reason: format!("{e:?}"),
+    }
 }
 
 /// The type name of an existing pub/sub service, as `<user header>[<payload>]` for slices.
-pub fn existing_type_name<S: Service>(name: &ServiceName, config: &iceoryx2::config::Config) -> Option<String> {
+pub fn existing_type_name<S: Service>(
+    name: &ServiceName,
+    config: &iceoryx2::config::Config,
+) -> Option<String> {
     let details = S::details(name, config, MessagingPattern::PublishSubscribe).ok()??;
     let iceoryx2::service::static_config::messaging_pattern::MessagingPattern::PublishSubscribe(ps) =
         details.static_details.messaging_pattern()
@@ -254,12 +261,16 @@ fn map_open_error<S: Service, E: Debug>(
     p: &EdgeParams,
     ours: String,
 ) -> PortError {
-    if format!("{e:?}").contains("IncompatibleTypes") {
-        if let Ok(name) = ServiceName::new(&p.service) {
-            let theirs = existing_type_name::<S>(&name, node.config())
-                .unwrap_or_else(|| "an unknown type".to_owned());
-            return PortError::TypeMismatch { service: p.service.clone(), ours, theirs };
-        }
+    if format!("{e:?}").contains("IncompatibleTypes")
+        && let Ok(name) = ServiceName::new(&p.service)
+    {
+        let theirs = existing_type_name::<S>(&name, node.config())
+            .unwrap_or_else(|| "an unknown type".to_owned());
+        return PortError::TypeMismatch {
+            service: p.service.clone(),
+            ours,
+            theirs,
+        };
     }
     open_err(p, "publish-subscribe", e)
 }
@@ -278,12 +289,20 @@ pub fn event_service<S: Service>(
         .map_err(|e| open_err(p, "event", e))
 }
 
-struct TypedInput<S: Service + 'static, P: IceoryxSend + Debug + ?Sized + 'static, U: Debug + ZeroCopySend + 'static> {
+struct TypedInput<
+    S: Service + 'static,
+    P: IceoryxSend + Debug + ?Sized + 'static,
+    U: Debug + ZeroCopySend + 'static,
+> {
     subscriber: Subscriber<S, P, U>,
     held: Option<Sample<S, P, U>>,
 }
 
-struct TypedOutput<S: Service + 'static, P: IceoryxSend + Debug + ?Sized + 'static, U: Debug + ZeroCopySend + 'static> {
+struct TypedOutput<
+    S: Service + 'static,
+    P: IceoryxSend + Debug + ?Sized + 'static,
+    U: Debug + ZeroCopySend + 'static,
+> {
     publisher: Publisher<S, P, U>,
     notifier: Notifier<S>,
     max_len: usize,
@@ -309,7 +328,10 @@ fn open_fixed_input<S: Service + 'static, M: Message>(
         .buffer_size(p.buffer)
         .create()
         .map_err(|e| open_err(p, "subscriber", e))?;
-    Ok(Box::new(TypedInput::<S, M, ()> { subscriber, held: None }))
+    Ok(Box::new(TypedInput::<S, M, ()> {
+        subscriber,
+        held: None,
+    }))
 }
 
 fn open_slice_input<S: Service + 'static, M: SliceMessage>(
@@ -333,7 +355,10 @@ fn open_slice_input<S: Service + 'static, M: SliceMessage>(
         .buffer_size(p.buffer)
         .create()
         .map_err(|e| open_err(p, "subscriber", e))?;
-    Ok(Box::new(TypedInput::<S, [M::Element], M::Header> { subscriber, held: None }))
+    Ok(Box::new(TypedInput::<S, [M::Element], M::Header> {
+        subscriber,
+        held: None,
+    }))
 }
 
 fn open_fixed_output<S: Service + 'static, M: Message>(
@@ -351,12 +376,19 @@ fn open_fixed_output<S: Service + 'static, M: Message>(
         .max_publishers(p.max_publishers)
         .open_or_create()
         .map_err(|e| map_open_error(e, node, p, dexflow_schemas::message_type_name::<M>()))?;
-    let publisher = service.publisher_builder().create().map_err(|e| open_err(p, "publisher", e))?;
+    let publisher = service
+        .publisher_builder()
+        .create()
+        .map_err(|e| open_err(p, "publisher", e))?;
     let notifier = event_service(node, &name, p)?
         .notifier_builder()
         .create()
         .map_err(|e| open_err(p, "notifier", e))?;
-    Ok(Box::new(TypedOutput::<S, M, ()> { publisher, notifier, max_len: 1 }))
+    Ok(Box::new(TypedOutput::<S, M, ()> {
+        publisher,
+        notifier,
+        max_len: 1,
+    }))
 }
 
 fn open_slice_output<S: Service + 'static, M: SliceMessage>(
@@ -469,7 +501,10 @@ impl<S: Service + 'static, M: Message> OutputPort for TypedOutput<S, M, ()> {
         fill: &mut dyn FnMut(*mut u8, *mut u8, usize),
         stamp: &mut dyn FnMut(&mut Header),
     ) -> Result<(), SendFailure> {
-        let mut sample = self.publisher.loan_uninit().map_err(|_| SendFailure::Transport)?;
+        let mut sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|_| SendFailure::Transport)?;
         let ptr = sample.payload_mut().as_mut_ptr();
         // SAFETY: `M: Plain`, so zero bytes are a valid `M`; `fill` then writes the fields.
         unsafe { core::ptr::write_bytes(ptr, 0, 1) };
@@ -499,7 +534,10 @@ where
         if len > self.max_len {
             return Err(SendFailure::TooLarge);
         }
-        let mut sample = self.publisher.loan_slice_uninit(len).map_err(|_| SendFailure::Transport)?;
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(len)
+            .map_err(|_| SendFailure::Transport)?;
         let uh: *mut U = sample.user_header_mut();
         // SAFETY: `U: Plain`; the user header is zeroed before the operator fills it.
         unsafe { core::ptr::write_bytes(uh, 0, 1) };
@@ -526,16 +564,32 @@ impl<M: Message> PortKind for FixedKind<M> {
     fn is_slice(&self) -> bool {
         false
     }
-    fn open_input_ipc(&self, n: &Node<ipc::Service>, p: &EdgeParams) -> Result<Box<dyn InputPort>, PortError> {
+    fn open_input_ipc(
+        &self,
+        n: &Node<ipc::Service>,
+        p: &EdgeParams,
+    ) -> Result<Box<dyn InputPort>, PortError> {
         open_fixed_input::<_, M>(n, p)
     }
-    fn open_input_local(&self, n: &Node<local::Service>, p: &EdgeParams) -> Result<Box<dyn InputPort>, PortError> {
+    fn open_input_local(
+        &self,
+        n: &Node<local::Service>,
+        p: &EdgeParams,
+    ) -> Result<Box<dyn InputPort>, PortError> {
         open_fixed_input::<_, M>(n, p)
     }
-    fn open_output_ipc(&self, n: &Node<ipc::Service>, p: &EdgeParams) -> Result<Box<dyn OutputPort>, PortError> {
+    fn open_output_ipc(
+        &self,
+        n: &Node<ipc::Service>,
+        p: &EdgeParams,
+    ) -> Result<Box<dyn OutputPort>, PortError> {
         open_fixed_output::<_, M>(n, p)
     }
-    fn open_output_local(&self, n: &Node<local::Service>, p: &EdgeParams) -> Result<Box<dyn OutputPort>, PortError> {
+    fn open_output_local(
+        &self,
+        n: &Node<local::Service>,
+        p: &EdgeParams,
+    ) -> Result<Box<dyn OutputPort>, PortError> {
         open_fixed_output::<_, M>(n, p)
     }
 }
@@ -547,16 +601,32 @@ impl<M: SliceMessage> PortKind for SliceKind<M> {
     fn is_slice(&self) -> bool {
         true
     }
-    fn open_input_ipc(&self, n: &Node<ipc::Service>, p: &EdgeParams) -> Result<Box<dyn InputPort>, PortError> {
+    fn open_input_ipc(
+        &self,
+        n: &Node<ipc::Service>,
+        p: &EdgeParams,
+    ) -> Result<Box<dyn InputPort>, PortError> {
         open_slice_input::<_, M>(n, p)
     }
-    fn open_input_local(&self, n: &Node<local::Service>, p: &EdgeParams) -> Result<Box<dyn InputPort>, PortError> {
+    fn open_input_local(
+        &self,
+        n: &Node<local::Service>,
+        p: &EdgeParams,
+    ) -> Result<Box<dyn InputPort>, PortError> {
         open_slice_input::<_, M>(n, p)
     }
-    fn open_output_ipc(&self, n: &Node<ipc::Service>, p: &EdgeParams) -> Result<Box<dyn OutputPort>, PortError> {
+    fn open_output_ipc(
+        &self,
+        n: &Node<ipc::Service>,
+        p: &EdgeParams,
+    ) -> Result<Box<dyn OutputPort>, PortError> {
         open_slice_output::<_, M>(n, p)
     }
-    fn open_output_local(&self, n: &Node<local::Service>, p: &EdgeParams) -> Result<Box<dyn OutputPort>, PortError> {
+    fn open_output_local(
+        &self,
+        n: &Node<local::Service>,
+        p: &EdgeParams,
+    ) -> Result<Box<dyn OutputPort>, PortError> {
         open_slice_output::<_, M>(n, p)
     }
 }

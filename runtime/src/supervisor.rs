@@ -17,7 +17,9 @@ use iceoryx2::prelude::*;
 use crate::control::{self, ControlResponse, MAX_NODES, NodeStatus, command, supervised_state};
 use crate::graph::{CheckedGraph, RestartPolicy};
 use crate::launch::{LAUNCH_ENV, NodeLaunch, PREFIX_ENV, plan, stats_service};
-use crate::node_main::{STOP, iceoryx_config, install_stop_handlers, quiet_iceoryx, remove_domain_counter_if_unused};
+use crate::node_main::{
+    STOP, iceoryx_config, install_stop_handlers, quiet_iceoryx, remove_domain_counter_if_unused,
+};
 use crate::stats::NodeStats;
 
 /// Lines of a child's output kept to explain a failure.
@@ -93,7 +95,12 @@ struct Supervised {
     last_stats: Option<NodeStats>,
 }
 
-fn relay(name: String, stream: impl std::io::Read + Send + 'static, tail: Arc<Mutex<VecDeque<String>>>, to_stderr: bool) {
+fn relay(
+    name: String,
+    stream: impl std::io::Read + Send + 'static,
+    tail: Arc<Mutex<VecDeque<String>>>,
+    to_stderr: bool,
+) {
     std::thread::spawn(move || {
         for line in BufReader::new(stream).lines().map_while(Result::ok) {
             if to_stderr {
@@ -113,16 +120,23 @@ fn relay(name: String, stream: impl std::io::Read + Send + 'static, tail: Arc<Mu
 
 fn exit_code(status: std::process::ExitStatus) -> i32 {
     use std::os::unix::process::ExitStatusExt;
-    status.code().unwrap_or_else(|| -status.signal().unwrap_or(0))
+    status
+        .code()
+        .unwrap_or_else(|| -status.signal().unwrap_or(0))
 }
 
 fn describe_exit(code: i32) -> String {
-    if code < 0 { format!("was killed by signal {}", -code) } else { format!("exited with code {code}") }
+    if code < 0 {
+        format!("was killed by signal {}", -code)
+    } else {
+        format!("exited with code {code}")
+    }
 }
 
 impl Supervised {
     fn spawn(&mut self, opts: &RunOptions, prefix: &Option<String>) -> Result<(), RunError> {
-        let json = serde_json::to_string(&self.launch).map_err(|e| RunError::System(e.to_string()))?;
+        let json =
+            serde_json::to_string(&self.launch).map_err(|e| RunError::System(e.to_string()))?;
         let mut cmd = match &self.launch.exe {
             Some(exe) => Command::new(exe),
             None => {
@@ -131,13 +145,22 @@ impl Supervised {
                 c
             }
         };
-        cmd.env(LAUNCH_ENV, json).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped());
+        cmd.env(LAUNCH_ENV, json)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
         if let Some(p) = prefix {
             cmd.env(PREFIX_ENV, p);
         }
         let mut child = cmd.spawn().map_err(|e| RunError::NotReady {
             node: self.launch.node.clone(),
-            why: format!("cannot start `{}`: {e}", self.launch.exe.clone().unwrap_or_else(|| opts.node_exe.display().to_string())),
+            why: format!(
+                "cannot start `{}`: {e}",
+                self.launch
+                    .exe
+                    .clone()
+                    .unwrap_or_else(|| opts.node_exe.display().to_string())
+            ),
         })?;
         if let Ok(mut t) = self.tail.lock() {
             t.clear();
@@ -160,8 +183,16 @@ impl Supervised {
     fn tail_text(&self) -> String {
         // The relay threads may still be reading the last lines of a child that just exited.
         std::thread::sleep(Duration::from_millis(50));
-        let t = self.tail.lock().map(|t| t.iter().cloned().collect::<Vec<_>>()).unwrap_or_default();
-        if t.is_empty() { String::new() } else { format!("; its last output:\n  {}", t.join("\n  ")) }
+        let t = self
+            .tail
+            .lock()
+            .map(|t| t.iter().cloned().collect::<Vec<_>>())
+            .unwrap_or_default();
+        if t.is_empty() {
+            String::new()
+        } else {
+            format!("; its last output:\n  {}", t.join("\n  "))
+        }
     }
 
     fn poll_stats(&mut self) {
@@ -221,7 +252,10 @@ pub fn run(graph: &CheckedGraph, opts: &RunOptions) -> Result<RunSummary, RunErr
     if let Some(h) = &opts.host {
         launches.retain(|_, l| &l.host == h);
         if launches.is_empty() {
-            return Err(RunError::NothingToRun { graph: name.clone(), host: h.clone() });
+            return Err(RunError::NothingToRun {
+                graph: name.clone(),
+                host: h.clone(),
+            });
         }
     }
     let control = control::control_port_factory(&node, name).map_err(RunError::System)?;
@@ -266,7 +300,10 @@ pub fn run(graph: &CheckedGraph, opts: &RunOptions) -> Result<RunSummary, RunErr
     let result = supervise(&node, &server, &mut nodes, opts, &prefix, name);
     shutdown(&node, &mut nodes);
     let summary = RunSummary {
-        stats: nodes.iter().filter_map(|(k, n)| n.last_stats.map(|s| (k.clone(), s))).collect(),
+        stats: nodes
+            .iter()
+            .filter_map(|(k, n)| n.last_stats.map(|s| (k.clone(), s)))
+            .collect(),
         restarts: nodes.iter().map(|(k, n)| (k.clone(), n.restarts)).collect(),
     };
     drop(server);
@@ -278,7 +315,8 @@ pub fn run(graph: &CheckedGraph, opts: &RunOptions) -> Result<RunSummary, RunErr
     result.map(|()| summary)
 }
 
-type ControlServer = iceoryx2::port::server::Server<ipc::Service, control::ControlRequest, (), ControlResponse, ()>;
+type ControlServer =
+    iceoryx2::port::server::Server<ipc::Service, control::ControlRequest, (), ControlResponse, ()>;
 
 fn supervise(
     node: &Node<ipc::Service>,
@@ -306,12 +344,19 @@ fn supervise(
             if let Some(status) = n.child.as_mut().and_then(|c| c.try_wait().ok().flatten()) {
                 let code = exit_code(status);
                 n.child = None;
-                return Err(RunError::NotReady { node: n.launch.node.clone(), why: format!("it {}{}", describe_exit(code), n.tail_text()) });
+                return Err(RunError::NotReady {
+                    node: n.launch.node.clone(),
+                    why: format!("it {}{}", describe_exit(code), n.tail_text()),
+                });
             }
             if n.started.elapsed().as_secs_f64() > n.launch.ready_timeout_s {
                 return Err(RunError::NotReady {
                     node: n.launch.node.clone(),
-                    why: format!("no heartbeat within {} s (ready_timeout_s){}", n.launch.ready_timeout_s, n.tail_text()),
+                    why: format!(
+                        "no heartbeat within {} s (ready_timeout_s){}",
+                        n.launch.ready_timeout_s,
+                        n.tail_text()
+                    ),
                 });
             }
         }
@@ -322,7 +367,10 @@ fn supervise(
         std::thread::sleep(Duration::from_millis(10));
     }
     if opts.verbose {
-        eprintln!("dexflow: graph `{graph}` running with {} nodes", nodes.len());
+        eprintln!(
+            "dexflow: graph `{graph}` running with {} nodes",
+            nodes.len()
+        );
     }
     let started = Instant::now();
     loop {
@@ -353,7 +401,11 @@ fn supervise(
                     if code != 0 {
                         return Err(RunError::NodeFailed {
                             node: n.launch.node.clone(),
-                            why: format!("{} and its restart policy is `never`{}", describe_exit(code), n.tail_text()),
+                            why: format!(
+                                "{} and its restart policy is `never`{}",
+                                describe_exit(code),
+                                n.tail_text()
+                            ),
                         });
                     }
                     eprintln!("dexflow: node `{}` finished", n.launch.node);
@@ -375,11 +427,16 @@ fn supervise(
                 if n.started.elapsed() > Duration::from_secs(10) {
                     n.consecutive = 0;
                 }
-                let backoff = (n.launch.restart.backoff_ms << n.consecutive.min(16)).min(n.launch.restart.max_backoff_ms);
+                let backoff = (n.launch.restart.backoff_ms << n.consecutive.min(16))
+                    .min(n.launch.restart.max_backoff_ms);
                 n.consecutive += 1;
                 n.state = supervised_state::RESTARTING;
                 n.restart_at = Some(Instant::now() + Duration::from_millis(backoff));
-                eprintln!("dexflow: node `{}` {}; restarting in {backoff} ms", n.launch.node, describe_exit(code));
+                eprintln!(
+                    "dexflow: node `{}` {}; restarting in {backoff} ms",
+                    n.launch.node,
+                    describe_exit(code)
+                );
             }
         }
         if exited {
@@ -399,7 +456,11 @@ fn supervise(
 }
 
 /// Answers pending control requests; returns true when a stop was requested.
-fn answer_control(server: &ControlServer, nodes: &BTreeMap<String, Supervised>, graph: &str) -> bool {
+fn answer_control(
+    server: &ControlServer,
+    nodes: &BTreeMap<String, Supervised>,
+    graph: &str,
+) -> bool {
     let mut stop = false;
     while let Ok(Some(req)) = server.receive() {
         if req.payload().command == command::STOP {
@@ -444,7 +505,10 @@ fn shutdown(node: &Node<ipc::Service>, nodes: &mut BTreeMap<String, Supervised>)
         if Instant::now() > deadline {
             for n in nodes.values_mut() {
                 if let Some(mut c) = n.child.take() {
-                    eprintln!("dexflow: node `{}` did not stop within 3 s; killing it", n.launch.node);
+                    eprintln!(
+                        "dexflow: node `{}` did not stop within 3 s; killing it",
+                        n.launch.node
+                    );
                     let _ = c.kill();
                     let _ = c.wait();
                 }

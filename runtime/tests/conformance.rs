@@ -9,7 +9,9 @@ use dexflow_runtime::host::{Host, HostError};
 use dexflow_runtime::launch::{InputLaunch, NodeLaunch};
 use dexflow_runtime::operator::*;
 use dexflow_runtime::port::{EdgeParams, PortError, Transport};
-use dexflow_schemas::{FrameName, HandJoints, Message, Plain, Pose, SliceMessage, Stamped, ZeroCopySend};
+use dexflow_schemas::{
+    FrameName, HandJoints, Message, Plain, Pose, SliceMessage, Stamped, ZeroCopySend,
+};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 
@@ -27,7 +29,10 @@ impl Operator for Source {
     type Config = Empty;
     type State = ();
     fn new(_: Empty, p: &mut PortDecl) -> Result<Self, InitError> {
-        Ok(Self { out: p.output("pose"), n: 0 })
+        Ok(Self {
+            out: p.output("pose"),
+            n: 0,
+        })
     }
     fn step(&mut self, ctx: &mut Ctx<'_>) -> Result<Step, StepError> {
         let mut m = Pose::zeroed();
@@ -52,7 +57,13 @@ impl Operator for Latest {
     type Config = Empty;
     type State = ();
     fn new(_: Empty, p: &mut PortDecl) -> Result<Self, InitError> {
-        Ok(Self { input: p.input("pose"), out: p.output("pose"), seen: vec![], steps: 0, stale_steps: 0 })
+        Ok(Self {
+            input: p.input("pose"),
+            out: p.output("pose"),
+            seen: vec![],
+            steps: 0,
+            stale_steps: 0,
+        })
     }
     fn step(&mut self, ctx: &mut Ctx<'_>) -> Result<Step, StepError> {
         self.steps += 1;
@@ -81,11 +92,16 @@ impl Operator for Queued {
     type Config = Empty;
     type State = ();
     fn new(_: Empty, p: &mut PortDecl) -> Result<Self, InitError> {
-        Ok(Self { input: p.queued_input("pose"), seen: vec![] })
+        Ok(Self {
+            input: p.queued_input("pose"),
+            seen: vec![],
+        })
     }
     fn step(&mut self, ctx: &mut Ctx<'_>) -> Result<Step, StepError> {
         let seen = &mut self.seen;
-        ctx.for_each(&self.input, |p| seen.push((p.header.seq, p.header.capture_ns, p.header.origin_ns)));
+        ctx.for_each(&self.input, |p| {
+            seen.push((p.header.seq, p.header.capture_ns, p.header.origin_ns))
+        });
         Ok(Step::Continue)
     }
 }
@@ -135,7 +151,12 @@ impl Operator for FrameSource {
         if c.width == 0 {
             return Err(InitError::config("width", "must be > 0"));
         }
-        Ok(Self { out: p.slice_output("frame", (c.width * c.height) as usize), w: c.width, h: c.height, n: 0 })
+        Ok(Self {
+            out: p.slice_output("frame", (c.width * c.height) as usize),
+            w: c.width,
+            h: c.height,
+            n: 0,
+        })
     }
     fn step(&mut self, ctx: &mut Ctx<'_>) -> Result<Step, StepError> {
         let n = self.n;
@@ -163,14 +184,26 @@ impl Operator for FrameSink {
     type Config = Empty;
     type State = ();
     fn new(_: Empty, p: &mut PortDecl) -> Result<Self, InitError> {
-        Ok(Self { input: p.slice_input("frame"), ok: 0, bad: 0, captures: vec![] })
+        Ok(Self {
+            input: p.slice_input("frame"),
+            ok: 0,
+            bad: 0,
+            captures: vec![],
+        })
     }
     fn step(&mut self, ctx: &mut Ctx<'_>) -> Result<Step, StepError> {
         if let Some((h, bytes)) = ctx.fresh_slice(&self.input) {
             let n = h.header.capture_ns - 1000;
             let good = bytes.len() == (h.width * h.height) as usize
-                && bytes.iter().enumerate().all(|(i, &b)| b == ((i as u64 + n) % 251) as u8);
-            if good { self.ok += 1 } else { self.bad += 1 }
+                && bytes
+                    .iter()
+                    .enumerate()
+                    .all(|(i, &b)| b == ((i as u64 + n) % 251) as u8);
+            if good {
+                self.ok += 1
+            } else {
+                self.bad += 1
+            }
             self.captures.push(h.header.capture_ns);
         }
         Ok(Step::Continue)
@@ -186,7 +219,9 @@ impl Operator for WrongType {
     type Config = Empty;
     type State = ();
     fn new(_: Empty, p: &mut PortDecl) -> Result<Self, InitError> {
-        Ok(Self { _input: p.input("pose") })
+        Ok(Self {
+            _input: p.input("pose"),
+        })
     }
     fn step(&mut self, _: &mut Ctx<'_>) -> Result<Step, StepError> {
         Ok(Step::Continue)
@@ -194,10 +229,21 @@ impl Operator for WrongType {
 }
 
 fn edge(service: &str, max_slice_len: usize) -> EdgeParams {
-    EdgeParams { service: service.to_owned(), buffer: 16, max_subscribers: 4, max_publishers: 2, max_slice_len }
+    EdgeParams {
+        service: service.to_owned(),
+        buffer: 16,
+        max_subscribers: 4,
+        max_publishers: 2,
+        max_slice_len,
+    }
 }
 
-fn launch(graph: &str, node: &str, inputs: &[(&str, &str, Option<u64>)], outputs: &[(&str, &str, usize)]) -> NodeLaunch {
+fn launch(
+    graph: &str,
+    node: &str,
+    inputs: &[(&str, &str, Option<u64>)],
+    outputs: &[(&str, &str, usize)],
+) -> NodeLaunch {
     NodeLaunch {
         graph: graph.to_owned(),
         node: node.to_owned(),
@@ -209,11 +255,20 @@ fn launch(graph: &str, node: &str, inputs: &[(&str, &str, Option<u64>)], outputs
             .map(|(port, svc, deadline)| {
                 (
                     port.to_string(),
-                    InputLaunch { edge: edge(svc, 0), queue: 16, deadline_ns: *deadline, trigger: true, from: svc.to_string() },
+                    InputLaunch {
+                        edge: edge(svc, 0),
+                        queue: 16,
+                        deadline_ns: *deadline,
+                        trigger: true,
+                        from: svc.to_string(),
+                    },
                 )
             })
             .collect::<BTreeMap<_, _>>(),
-        outputs: outputs.iter().map(|(p, s, l)| (p.to_string(), edge(s, *l))).collect(),
+        outputs: outputs
+            .iter()
+            .map(|(p, s, l)| (p.to_string(), edge(s, *l)))
+            .collect(),
         rate_hz: None,
         deadline_ns: None,
         on_miss: MissPolicy::Warn,
@@ -242,7 +297,8 @@ impl core::ops::Deref for Domain {
 
 fn config(test: &str) -> Domain {
     let mut c = iceoryx2::config::Config::global_config().clone();
-    c.global.prefix = FileName::new(format!("dfc_{}_{}_", std::process::id(), test).as_bytes()).unwrap();
+    c.global.prefix =
+        FileName::new(format!("dfc_{}_{}_", std::process::id(), test).as_bytes()).unwrap();
     Domain(c)
 }
 
@@ -254,9 +310,15 @@ where
     let cfg = config(&g);
     let a = format!("dexflow/{g}/src/pose");
     let b = format!("dexflow/{g}/mid/pose");
-    let mut src = Host::<S, Source>::launch(launch(&g, "src", &[], &[("pose", &a, 0)]), &cfg).unwrap();
-    let mut mid = Host::<S, Latest>::launch(launch(&g, "mid", &[("pose", &a, None)], &[("pose", &b, 0)]), &cfg).unwrap();
-    let mut end = Host::<S, Queued>::launch(launch(&g, "end", &[("pose", &b, None)], &[]), &cfg).unwrap();
+    let mut src =
+        Host::<S, Source>::launch(launch(&g, "src", &[], &[("pose", &a, 0)]), &cfg).unwrap();
+    let mut mid = Host::<S, Latest>::launch(
+        launch(&g, "mid", &[("pose", &a, None)], &[("pose", &b, 0)]),
+        &cfg,
+    )
+    .unwrap();
+    let mut end =
+        Host::<S, Queued>::launch(launch(&g, "end", &[("pose", &b, None)], &[]), &cfg).unwrap();
     for k in 0..20u64 {
         let t = 1_000_000 + k * 10_000_000;
         src.step_at(t).unwrap();
@@ -264,17 +326,32 @@ where
         end.step_at(t + 2_000).unwrap();
     }
     let seen = &mid.operator().seen;
-    assert_eq!(seen.len(), 20, "every sample reached the latest-value reader");
+    assert_eq!(
+        seen.len(),
+        20,
+        "every sample reached the latest-value reader"
+    );
     for (k, (seq, x)) in seen.iter().enumerate() {
-        assert_eq!((*seq, *x), (k as u64, k as f64), "sequence numbers are per output, from 0, no gaps");
+        assert_eq!(
+            (*seq, *x),
+            (k as u64, k as f64),
+            "sequence numbers are per output, from 0, no gaps"
+        );
     }
     let out = &end.operator().seen;
     assert_eq!(out.len(), 20);
     for (k, (seq, capture, origin)) in out.iter().enumerate() {
         let t = 1_000_000 + k as u64 * 10_000_000;
         assert_eq!(*seq, k as u64);
-        assert_eq!(*capture, t + 1_000, "a zero capture stamp becomes the step time");
-        assert_eq!(*origin, t, "the origin stamp is the oldest capture the sample depends on");
+        assert_eq!(
+            *capture,
+            t + 1_000,
+            "a zero capture stamp becomes the step time"
+        );
+        assert_eq!(
+            *origin, t,
+            "the origin stamp is the oldest capture the sample depends on"
+        );
     }
 }
 
@@ -285,19 +362,38 @@ where
     let g = format!("order-{tag}");
     let cfg = config(&g);
     let a = format!("dexflow/{g}/src/pose");
-    let mut src = Host::<S, Source>::launch(launch(&g, "src", &[], &[("pose", &a, 0)]), &cfg).unwrap();
-    let mut latest = Host::<S, Latest>::launch(launch(&g, "latest", &[("pose", &a, None)], &[("pose", &format!("dexflow/{g}/latest/pose"), 0)]), &cfg).unwrap();
-    let mut queued = Host::<S, Queued>::launch(launch(&g, "queued", &[("pose", &a, None)], &[]), &cfg).unwrap();
+    let mut src =
+        Host::<S, Source>::launch(launch(&g, "src", &[], &[("pose", &a, 0)]), &cfg).unwrap();
+    let mut latest = Host::<S, Latest>::launch(
+        launch(
+            &g,
+            "latest",
+            &[("pose", &a, None)],
+            &[("pose", &format!("dexflow/{g}/latest/pose"), 0)],
+        ),
+        &cfg,
+    )
+    .unwrap();
+    let mut queued =
+        Host::<S, Queued>::launch(launch(&g, "queued", &[("pose", &a, None)], &[]), &cfg).unwrap();
     for k in 0..5 {
         src.step_at(100 + k).unwrap();
     }
     latest.step_at(200).unwrap();
     queued.step_at(200).unwrap();
-    assert_eq!(latest.operator().seen, vec![(4, 4.0)], "a latest-value input sees only the newest sample");
+    assert_eq!(
+        latest.operator().seen,
+        vec![(4, 4.0)],
+        "a latest-value input sees only the newest sample"
+    );
     assert_eq!(latest.stats().inputs[0].superseded, 4);
     assert_eq!(latest.stats().inputs[0].received, 5);
     let seqs: Vec<u64> = queued.operator().seen.iter().map(|s| s.0).collect();
-    assert_eq!(seqs, vec![0, 1, 2, 3, 4], "a queued input takes every sample in order");
+    assert_eq!(
+        seqs,
+        vec![0, 1, 2, 3, 4],
+        "a queued input takes every sample in order"
+    );
     // No new data: the latest reader steps but sees nothing fresh.
     latest.step_at(300).unwrap();
     assert_eq!(latest.operator().seen.len(), 1);
@@ -314,14 +410,24 @@ where
     let mut l = launch(&g, "cam", &[], &[("frame", &a, 640 * 480)]);
     l.config = serde_json::json!({ "width": 640, "height": 480 });
     let mut cam = Host::<S, FrameSource>::launch(l, &cfg).unwrap();
-    let mut sink = Host::<S, FrameSink>::launch(launch(&g, "sink", &[("frame", &a, None)], &[]), &cfg).unwrap();
+    let mut sink =
+        Host::<S, FrameSink>::launch(launch(&g, "sink", &[("frame", &a, None)], &[]), &cfg)
+            .unwrap();
     for k in 0..6 {
         cam.step_at(k * 1000 + 1).unwrap();
         sink.step_at(k * 1000 + 2).unwrap();
     }
     let s = sink.operator();
-    assert_eq!((s.ok, s.bad), (6, 0), "every byte of every frame arrived as written");
-    assert_eq!(s.captures, (1000..1006).collect::<Vec<_>>(), "stamps set inside `fill` are kept");
+    assert_eq!(
+        (s.ok, s.bad),
+        (6, 0),
+        "every byte of every frame arrived as written"
+    );
+    assert_eq!(
+        s.captures,
+        (1000..1006).collect::<Vec<_>>(),
+        "stamps set inside `fill` are kept"
+    );
 }
 
 fn input_deadlines_and_miss_policies<S: Transport>(tag: &str)
@@ -332,9 +438,15 @@ where
     let cfg = config(&g);
     let a = format!("dexflow/{g}/src/pose");
     let ms = 1_000_000u64;
-    let mut src = Host::<S, Source>::launch(launch(&g, "src", &[], &[("pose", &a, 0)]), &cfg).unwrap();
+    let mut src =
+        Host::<S, Source>::launch(launch(&g, "src", &[], &[("pose", &a, 0)]), &cfg).unwrap();
     let mk = |node: &str, policy: MissPolicy| {
-        let mut l = launch(&g, node, &[("pose", &a, Some(50 * ms))], &[("pose", &format!("dexflow/{g}/{node}/pose"), 0)]);
+        let mut l = launch(
+            &g,
+            node,
+            &[("pose", &a, Some(50 * ms))],
+            &[("pose", &format!("dexflow/{g}/{node}/pose"), 0)],
+        );
         l.on_miss = policy;
         Host::<S, Latest>::launch(l, &cfg).unwrap()
     };
@@ -355,7 +467,11 @@ where
     assert!(matches!(e, HostError::MissStop { .. }), "{e}");
     assert!(e.to_string().contains("input `pose`"), "{e}");
     assert_eq!(warn.operator().steps, 2, "warn steps anyway");
-    assert_eq!(warn.operator().stale_steps, 1, "and the operator sees the input as stale");
+    assert_eq!(
+        warn.operator().stale_steps,
+        1,
+        "and the operator sees the input as stale"
+    );
     assert_eq!(hold.operator().steps, 1, "hold skips the step");
     assert_eq!(warn.stats().inputs[0].misses, 1);
     assert_eq!(hold.stats().held, 1);
@@ -366,7 +482,11 @@ where
     warn.step_at(t0 + 131 * ms).unwrap();
     assert_eq!(warn.operator().stale_steps, 2);
     warn.step_at(t0 + 140 * ms).unwrap();
-    assert_eq!(warn.operator().stale_steps, 2, "fresh data clears staleness");
+    assert_eq!(
+        warn.operator().stale_steps,
+        2,
+        "fresh data clears staleness"
+    );
 }
 
 fn type_mismatch_names_both_types<S: Transport>(tag: &str)
@@ -377,16 +497,23 @@ where
     let cfg = config(&g);
     let a = format!("dexflow/{g}/src/pose");
     let _src = Host::<S, Source>::launch(launch(&g, "src", &[], &[("pose", &a, 0)]), &cfg).unwrap();
-    let e = Host::<S, WrongType>::launch(launch(&g, "wrong", &[("pose", &a, None)], &[]), &cfg).unwrap_err();
+    let e = Host::<S, WrongType>::launch(launch(&g, "wrong", &[("pose", &a, None)], &[]), &cfg)
+        .unwrap_err();
     match &e {
-        HostError::Port { source: PortError::TypeMismatch { ours, theirs, .. }, .. } => {
+        HostError::Port {
+            source: PortError::TypeMismatch { ours, theirs, .. },
+            ..
+        } => {
             assert_eq!(ours, "dexflow.HandJoints.v1");
             assert_eq!(theirs, "dexflow.Pose.v1");
         }
         other => panic!("expected a type mismatch, got {other}"),
     }
     let text = e.to_string();
-    assert!(text.contains("dexflow.HandJoints.v1") && text.contains("dexflow.Pose.v1"), "{text}");
+    assert!(
+        text.contains("dexflow.HandJoints.v1") && text.contains("dexflow.Pose.v1"),
+        "{text}"
+    );
 }
 
 fn wiring_and_config_errors<S: Transport>(tag: &str)
@@ -395,12 +522,28 @@ where
 {
     let g = format!("wiring-{tag}");
     let cfg = config(&g);
-    let e = Host::<S, Latest>::launch(launch(&g, "x", &[], &[("pose", &format!("dexflow/{g}/x/pose"), 0)]), &cfg).unwrap_err();
-    assert!(e.to_string().contains("required input `pose` is not connected"), "{e}");
-    let mut l = launch(&g, "cam", &[], &[("frame", &format!("dexflow/{g}/cam/frame"), 16)]);
+    let e = Host::<S, Latest>::launch(
+        launch(&g, "x", &[], &[("pose", &format!("dexflow/{g}/x/pose"), 0)]),
+        &cfg,
+    )
+    .unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("required input `pose` is not connected"),
+        "{e}"
+    );
+    let mut l = launch(
+        &g,
+        "cam",
+        &[],
+        &[("frame", &format!("dexflow/{g}/cam/frame"), 16)],
+    );
     l.config = serde_json::json!({ "width": 0, "height": 4 });
     let e = Host::<S, FrameSource>::launch(l.clone(), &cfg).unwrap_err();
-    assert!(e.to_string().contains("config.width") && e.to_string().contains("must be > 0"), "{e}");
+    assert!(
+        e.to_string().contains("config.width") && e.to_string().contains("must be > 0"),
+        "{e}"
+    );
     l.config = serde_json::json!({ "width": 4, "hieght": 4 });
     let e = Host::<S, FrameSource>::launch(l, &cfg).unwrap_err();
     assert!(e.to_string().contains("unknown field `hieght`"), "{e}");

@@ -5,7 +5,9 @@
 use std::path::{Path, PathBuf};
 
 use dexflow_runtime::catalog::{Catalog, ConfigError, OperatorDescription, PathSegment, PortInfo};
-use dexflow_runtime::graph::{CheckedGraph, Diagnostic, check, check_file, load_str, render_diagnostics};
+use dexflow_runtime::graph::{
+    CheckedGraph, Diagnostic, check, check_file, load_str, render_diagnostics,
+};
 use serde::Deserialize;
 use serde::de::DeserializeOwned;
 
@@ -71,24 +73,36 @@ struct Level {
 struct TestCatalog;
 
 fn port(name: &str, type_name: &str, required: bool) -> PortInfo {
-    PortInfo { name: name.into(), type_name: type_name.into(), required, max_slice_len: None }
+    PortInfo {
+        name: name.into(),
+        type_name: type_name.into(),
+        required,
+        max_slice_len: None,
+    }
 }
 
 fn parse<T: DeserializeOwned>(config: &serde_json::Value) -> Result<(), ConfigError> {
     let empty = serde_json::json!({});
     let config = if config.is_null() { &empty } else { config };
-    serde_path_to_error::deserialize::<_, T>(config).map(drop).map_err(|e| {
-        let path = e
-            .path()
-            .iter()
-            .filter_map(|s| match s {
-                serde_path_to_error::Segment::Seq { index } => Some(PathSegment::Index(*index)),
-                serde_path_to_error::Segment::Map { key } => Some(PathSegment::Key(key.clone())),
-                _ => None,
-            })
-            .collect();
-        ConfigError { path, message: e.inner().to_string() }
-    })
+    serde_path_to_error::deserialize::<_, T>(config)
+        .map(drop)
+        .map_err(|e| {
+            let path = e
+                .path()
+                .iter()
+                .filter_map(|s| match s {
+                    serde_path_to_error::Segment::Seq { index } => Some(PathSegment::Index(*index)),
+                    serde_path_to_error::Segment::Map { key } => {
+                        Some(PathSegment::Key(key.clone()))
+                    }
+                    _ => None,
+                })
+                .collect();
+            ConfigError {
+                path,
+                message: e.inner().to_string(),
+            }
+        })
 }
 
 impl Catalog for TestCatalog {
@@ -96,19 +110,39 @@ impl Catalog for TestCatalog {
         vec!["merge.add", "sink.log", "source.counter", "transform.scale"]
     }
 
-    fn describe(&self, kind: &str, config: &serde_json::Value) -> Option<Result<OperatorDescription, ConfigError>> {
+    fn describe(
+        &self,
+        kind: &str,
+        config: &serde_json::Value,
+    ) -> Option<Result<OperatorDescription, ConfigError>> {
         let (parsed, inputs, outputs) = match kind {
-            "source.counter" => (parse::<CounterConfig>(config), vec![], vec![port("count", COUNT, false)]),
-            "transform.scale" => (parse::<ScaleConfig>(config), vec![port("x", COUNT, true)], vec![port("y", COUNT, false)]),
+            "source.counter" => (
+                parse::<CounterConfig>(config),
+                vec![],
+                vec![port("count", COUNT, false), port("pose", POSE, false)],
+            ),
+            "transform.scale" => (
+                parse::<ScaleConfig>(config),
+                vec![port("x", COUNT, true)],
+                vec![port("y", COUNT, false)],
+            ),
             "merge.add" => (
                 parse::<MergeConfig>(config),
                 vec![port("a", COUNT, true), port("b", COUNT, false)],
                 vec![port("sum", COUNT, false)],
             ),
-            "sink.log" => (parse::<LogConfig>(config), vec![port("value", COUNT, true), port("extra", POSE, false)], vec![]),
+            "sink.log" => (
+                parse::<LogConfig>(config),
+                vec![port("value", COUNT, true), port("extra", POSE, false)],
+                vec![],
+            ),
             _ => return None,
         };
-        Some(parsed.map(|()| OperatorDescription { inputs, outputs, state_version: 0 }))
+        Some(parsed.map(|()| OperatorDescription {
+            inputs,
+            outputs,
+            state_version: 0,
+        }))
     }
 
     fn config_schema(&self, _kind: &str) -> Option<serde_json::Value> {
@@ -126,12 +160,14 @@ fn text(lines: &[&str]) -> String {
 }
 
 fn check_text(file: &Path, text: &str) -> Result<CheckedGraph, Vec<Diagnostic>> {
-    let loaded = load_str(file, text).unwrap_or_else(|e| panic!("the graph must load:\n{}", render_diagnostics(&e)));
+    let loaded = load_str(file, text)
+        .unwrap_or_else(|e| panic!("the graph must load:\n{}", render_diagnostics(&e)));
     check(&loaded, &TestCatalog)
 }
 
 fn checked(lines: &[&str]) -> CheckedGraph {
-    check_text(Path::new("g.yaml"), &text(lines)).unwrap_or_else(|e| panic!("{}", render_diagnostics(&e)))
+    check_text(Path::new("g.yaml"), &text(lines))
+        .unwrap_or_else(|e| panic!("{}", render_diagnostics(&e)))
 }
 
 fn errors(lines: &[&str]) -> Vec<Diagnostic> {
@@ -143,18 +179,25 @@ fn errors(lines: &[&str]) -> Vec<Diagnostic> {
 
 /// `(line, col, message)` of every error.
 fn summary(all: &[Diagnostic]) -> Vec<(usize, usize, String)> {
-    all.iter().map(|d| (d.line, d.col, d.message.clone())).collect()
+    all.iter()
+        .map(|d| (d.line, d.col, d.message.clone()))
+        .collect()
 }
 
 fn expect(lines: &[&str], want: &[(usize, usize, &str)]) -> Vec<Diagnostic> {
     let all = errors(lines);
-    let want: Vec<(usize, usize, String)> = want.iter().map(|(l, c, m)| (*l, *c, (*m).to_owned())).collect();
+    let want: Vec<(usize, usize, String)> = want
+        .iter()
+        .map(|(l, c, m)| (*l, *c, (*m).to_owned()))
+        .collect();
     assert_eq!(summary(&all), want, "\n{}", render_diagnostics(&all));
     all
 }
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/graphs").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data/graphs")
+        .join(name)
 }
 
 const KINDS: &str = "`merge.add`, `sink.log`, `source.counter`, `transform.scale`";
@@ -164,7 +207,8 @@ const KINDS: &str = "`merge.add`, `sink.log`, `source.counter`, `transform.scale
 
 #[test]
 fn fixtures_pass() {
-    let g = check_file(&fixture("valid_pipeline.yaml"), &TestCatalog).unwrap_or_else(|e| panic!("{}", render_diagnostics(&e)));
+    let g = check_file(&fixture("valid_pipeline.yaml"), &TestCatalog)
+        .unwrap_or_else(|e| panic!("{}", render_diagnostics(&e)));
     assert_eq!(g.nodes.len(), 3);
     assert_eq!(g.nodes["counter"].host, "local");
     assert_eq!(g.nodes["counter"].exe, None);
@@ -172,16 +216,26 @@ fn fixtures_pass() {
     assert_eq!(g.nodes["log"].description.inputs.len(), 2);
     assert_eq!(g.spec.graph, "test-pipeline");
 
-    let h = check_file(&fixture("valid_hosts.yaml"), &TestCatalog).unwrap_or_else(|e| panic!("{}", render_diagnostics(&e)));
+    let h = check_file(&fixture("valid_hosts.yaml"), &TestCatalog)
+        .unwrap_or_else(|e| panic!("{}", render_diagnostics(&e)));
     assert_eq!(h.nodes["counter"].host, "workstation");
     assert_eq!(h.nodes["merge"].host, "nuc");
 }
 
 #[test]
 fn one_host_is_the_default() {
-    let g = checked(&["graph: g", "hosts: { nuc: {} }", "nodes:", "  c: { operator: source.counter, rate_hz: 1 }"]);
+    let g = checked(&[
+        "graph: g",
+        "hosts: { nuc: {} }",
+        "nodes:",
+        "  c: { operator: source.counter, rate_hz: 1 }",
+    ]);
     assert_eq!(g.nodes["c"].host, "nuc");
-    let g = checked(&["graph: g", "nodes:", "  c: { operator: source.counter, rate_hz: 1, host: local }"]);
+    let g = checked(&[
+        "graph: g",
+        "nodes:",
+        "  c: { operator: source.counter, rate_hz: 1, host: local }",
+    ]);
     assert_eq!(g.nodes["c"].host, "local");
 }
 
@@ -203,30 +257,61 @@ fn invalid_graph_name_and_node_ids() {
             (4, 3, "invalid node id `cam.1`"),
         ],
     );
-    assert!(all[0].help.as_deref().unwrap().contains("ASCII letters, digits, `_` and `-`, not starting with `_`"));
+    assert!(
+        all[0]
+            .help
+            .as_deref()
+            .unwrap()
+            .contains("ASCII letters, digits, `_` and `-`, not starting with `_`")
+    );
 }
 
 #[test]
 fn operator_and_exe_exactly_one() {
     let all = expect(
-        &["graph: g", "nodes:", "  a: { operator: source.counter, exe: ./x, rate_hz: 1 }", "  b: { rate_hz: 1 }"],
-        &[(3, 34, "node `a` has both `operator` and `exe`"), (4, 3, "node `b` has neither `operator` nor `exe`")],
+        &[
+            "graph: g",
+            "nodes:",
+            "  a: { operator: source.counter, exe: ./x, rate_hz: 1 }",
+            "  b: { rate_hz: 1 }",
+        ],
+        &[
+            (3, 34, "node `a` has both `operator` and `exe`"),
+            (4, 3, "node `b` has neither `operator` nor `exe`"),
+        ],
     );
     assert_eq!(
         all[1].help.as_deref(),
-        Some(format!("add `operator:` with one of {KINDS}, or `exe:` with an operator executable").as_str())
+        Some(
+            format!("add `operator:` with one of {KINDS}, or `exe:` with an operator executable")
+                .as_str()
+        )
     );
 }
 
 #[test]
 fn unknown_operator_kind_suggests_the_closest() {
     let all = expect(
-        &["graph: g", "nodes:", "  a: { operator: source.countr, rate_hz: 1 }"],
+        &[
+            "graph: g",
+            "nodes:",
+            "  a: { operator: source.countr, rate_hz: 1 }",
+        ],
         &[(3, 18, "unknown operator kind `source.countr`")],
     );
-    assert_eq!(all[0].help.as_deref(), Some(format!("did you mean `source.counter`? known kinds: {KINDS}").as_str()));
-    let all = errors(&["graph: g", "nodes:", "  a: { operator: camera, rate_hz: 1 }"]);
-    assert_eq!(all[0].help.as_deref(), Some(format!("known kinds: {KINDS}").as_str()));
+    assert_eq!(
+        all[0].help.as_deref(),
+        Some(format!("did you mean `source.counter`? known kinds: {KINDS}").as_str())
+    );
+    let all = errors(&[
+        "graph: g",
+        "nodes:",
+        "  a: { operator: camera, rate_hz: 1 }",
+    ]);
+    assert_eq!(
+        all[0].help.as_deref(),
+        Some(format!("known kinds: {KINDS}").as_str())
+    );
 }
 
 #[test]
@@ -239,8 +324,16 @@ fn exe_not_found() {
     ]);
     let all = check_text(Path::new("graphs/g.yaml"), &t).unwrap_err();
     let want = [
-        (3, 13, "operator executable `bin/missing-op` not found".to_owned()),
-        (4, 13, "operator executable `dexflow-no-such-operator` not found".to_owned()),
+        (
+            3,
+            13,
+            "operator executable `bin/missing-op` not found".to_owned(),
+        ),
+        (
+            4,
+            13,
+            "operator executable `dexflow-no-such-operator` not found".to_owned(),
+        ),
     ];
     assert_eq!(summary(&all), want, "{}", render_diagnostics(&all));
     assert_eq!(
@@ -248,8 +341,17 @@ fn exe_not_found() {
         Some("a path with `/` is relative to the graph file's folder; tried graphs/bin/missing-op")
     );
     let help = all[1].help.as_deref().unwrap();
-    assert!(help.starts_with("a bare name is looked up next to the dexflow executable, then on PATH; tried "), "{help}");
-    let next_to_us = std::env::current_exe().unwrap().parent().unwrap().join("dexflow-no-such-operator");
+    assert!(
+        help.starts_with(
+            "a bare name is looked up next to the dexflow executable, then on PATH; tried "
+        ),
+        "{help}"
+    );
+    let next_to_us = std::env::current_exe()
+        .unwrap()
+        .parent()
+        .unwrap()
+        .join("dexflow-no-such-operator");
     assert!(help.contains(&next_to_us.display().to_string()), "{help}");
 }
 
@@ -261,7 +363,11 @@ fn exe_nodes_describe_themselves() {
     std::fs::create_dir_all(dir.join("bin")).unwrap();
     let script = |name: &str, answer: &str| {
         let path = dir.join("bin").join(name);
-        std::fs::write(&path, format!("#!/bin/sh\ncat > /dev/null\nprintf '%s\\n' '{answer}'\n")).unwrap();
+        std::fs::write(
+            &path,
+            format!("#!/bin/sh\ncat > /dev/null\nprintf '%s\\n' '{answer}'\n"),
+        )
+        .unwrap();
         std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o755)).unwrap();
         path
     };
@@ -270,7 +376,10 @@ fn exe_nodes_describe_themselves() {
         r#"{"Ok":{"inputs":[],"outputs":[{"name":"count","type_name":"test.Count.v1","required":false,"max_slice_len":null}],"state_version":1}}"#,
     );
     script("junk-op", "hello");
-    script("picky-op", r#"{"ConfigError":{"path":[{"Key":"speed"}],"message":"unknown field `speed`, expected `rate`"}}"#);
+    script(
+        "picky-op",
+        r#"{"ConfigError":{"path":[{"Key":"speed"}],"message":"unknown field `speed`, expected `rate`"}}"#,
+    );
     let not_executable = dir.join("bin").join("plain-file");
     std::fs::write(&not_executable, "data").unwrap();
     let graph = dir.join("g.yaml");
@@ -299,10 +408,28 @@ fn exe_nodes_describe_themselves() {
     let s = summary(&all);
     assert_eq!(s.len(), 3, "{}", render_diagnostics(&all));
     assert_eq!((s[0].0, s[0].1), (3, 13));
-    assert!(s[0].2.contains("is not a dexflow operator executable"), "{}", s[0].2);
-    assert_eq!(s[1], (4, 48, "invalid config for `bin/picky-op` at `config.speed`: unknown field `speed`".to_owned()));
+    assert!(
+        s[0].2.contains("is not a dexflow operator executable"),
+        "{}",
+        s[0].2
+    );
+    assert_eq!(
+        s[1],
+        (
+            4,
+            50,
+            "invalid config for `bin/picky-op` at `config.speed`: unknown field `speed`".to_owned()
+        )
+    );
     assert_eq!(all[1].help.as_deref(), Some("expected `rate`"));
-    assert_eq!(s[2], (5, 13, "operator executable `bin/plain-file` not found".to_owned()));
+    assert_eq!(
+        s[2],
+        (
+            5,
+            13,
+            "operator executable `bin/plain-file` not found".to_owned()
+        )
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -323,13 +450,28 @@ fn invalid_operator_config_at_its_position() {
             "        - { name: high, threshold: high }",
         ],
         &[
-            (3, 56, "invalid config for `source.counter` at `config.strat`: unknown field `strat`"),
-            (4, 6, "invalid config for `transform.scale`: missing field `factor`"),
-            (11, 36, "invalid config for `sink.log` at `config.levels[1].threshold`: invalid type: string \"high\""),
+            (
+                3,
+                56,
+                "invalid config for `source.counter` at `config.strat`: unknown field `strat`",
+            ),
+            (
+                4,
+                6,
+                "invalid config for `transform.scale`: missing field `factor`",
+            ),
+            (
+                11,
+                36,
+                "invalid config for `sink.log` at `config.levels[1].threshold`: invalid type: string \"high\"",
+            ),
         ],
     );
     assert_eq!(all[0].help.as_deref(), Some("expected `start` or `step`"));
-    assert_eq!(all[1].help.as_deref(), Some("see the config schema of `transform.scale` in schemas/graph.schema.json"));
+    assert_eq!(
+        all[1].help.as_deref(),
+        Some("see the config schema of `transform.scale` in schemas/graph.schema.json")
+    );
     assert_eq!(all[2].help.as_deref(), Some("expected f64"));
 }
 
@@ -342,21 +484,37 @@ fn undeclared_inputs() {
             "  c: { operator: source.counter, rate_hz: 1, inputs: { x: c/count } }",
             "  l: { operator: sink.log, inputs: { value: c/count, valeu: c/count } }",
         ],
-        &[(3, 53, "node `c` has no input `x`"), (4, 54, "node `l` has no input `valeu`")],
+        &[
+            (3, 56, "node `c` has no input `x`"),
+            (4, 54, "node `l` has no input `valeu`"),
+        ],
     );
-    assert_eq!(all[0].help.as_deref(), Some("`source.counter` declares no inputs"));
-    assert_eq!(all[1].help.as_deref(), Some("did you mean `value`? inputs of `sink.log`: `value`, `extra`"));
+    assert_eq!(
+        all[0].help.as_deref(),
+        Some("`source.counter` declares no inputs")
+    );
+    assert_eq!(
+        all[1].help.as_deref(),
+        Some("did you mean `value`? inputs of `sink.log`: `value`, `extra`")
+    );
 }
 
 #[test]
 fn required_inputs_must_be_connected() {
     let all = expect(
-        &["graph: g", "nodes:", "  c: { operator: source.counter, rate_hz: 1 }", "  l: { operator: sink.log, rate_hz: 1 }"],
+        &[
+            "graph: g",
+            "nodes:",
+            "  c: { operator: source.counter, rate_hz: 1 }",
+            "  l: { operator: sink.log, rate_hz: 1 }",
+        ],
         &[(4, 6, "required input `value` of node `l` is not connected")],
     );
     assert_eq!(
         all[0].help.as_deref(),
-        Some("add `value: c/count` under `inputs:`; it takes `test.Count.v1` (outputs of that type: `c/count`)")
+        Some(
+            "add `value: c/count` under `inputs:`; it takes `test.Count.v1` (outputs of that type: `c/count`)"
+        )
     );
 }
 
@@ -372,23 +530,48 @@ fn from_shape_unknown_node_and_unknown_output() {
             "  d: { operator: transform.scale, inputs: { x: { from: c/cnt } }, config: { factor: 1 } }",
         ],
         &[
-            (4, 48, "input `x` of `a`: `c` is not of the form `node/output`"),
+            (
+                4,
+                48,
+                "input `x` of `a`: `c` is not of the form `node/output`",
+            ),
             (5, 48, "input `x` of `b` comes from unknown node `cc`"),
             (6, 56, "node `c` has no output `cnt`"),
         ],
     );
-    assert_eq!(all[0].help.as_deref(), Some("write the producing node's id and output, e.g. `camera/rgbd`"));
-    assert_eq!(all[1].help.as_deref(), Some("did you mean `c`? nodes of this graph: `a`, `b`, `c`, `d`"));
-    assert_eq!(all[2].help.as_deref(), Some("did you mean `count`? outputs of `c`: `count`"));
+    assert_eq!(
+        all[0].help.as_deref(),
+        Some("write the producing node's id and output, e.g. `camera/rgbd`")
+    );
+    assert_eq!(
+        all[1].help.as_deref(),
+        Some("did you mean `c`? nodes of this graph: `a`, `b`, `c`, `d`")
+    );
+    assert_eq!(
+        all[2].help.as_deref(),
+        Some("did you mean `count`? outputs of `c`: `count`, `pose`")
+    );
 }
 
 #[test]
 fn message_type_mismatch_names_both_types() {
     let all = expect(
-        &["graph: g", "nodes:", "  c: { operator: source.counter, rate_hz: 1 }", "  l: { operator: sink.log, inputs: { value: c/count, extra: c/count } }"],
-        &[(4, 61, "message type mismatch: input `extra` of `l` takes `test.Pose.v1`, but `c/count` publishes `test.Count.v1`")],
+        &[
+            "graph: g",
+            "nodes:",
+            "  c: { operator: source.counter, rate_hz: 1 }",
+            "  l: { operator: sink.log, inputs: { value: c/count, extra: c/count } }",
+        ],
+        &[(
+            4,
+            61,
+            "message type mismatch: input `extra` of `l` takes `test.Pose.v1`, but `c/count` publishes `test.Count.v1`",
+        )],
     );
-    assert_eq!(all[0].help.as_deref(), Some("connect an output of type `test.Pose.v1`"));
+    assert_eq!(
+        all[0].help.as_deref(),
+        Some("connect an output of type `test.Pose.v1`")
+    );
 }
 
 #[test]
@@ -401,11 +584,15 @@ fn cycles_without_delay() {
         "  s: { operator: transform.scale, inputs: { x: m/sum }, config: { factor: 1 } }",
     ];
     let all = expect(&cycle, &[(4, 51, "cycle with no delay: m -> s -> m")]);
-    assert_eq!(all[0].help.as_deref(), Some("make one node periodic (rate_hz) or mark one input `trigger: false`"));
+    assert_eq!(
+        all[0].help.as_deref(),
+        Some("make one node periodic (rate_hz) or mark one input `trigger: false`")
+    );
 
     // Either fix breaks it.
     let mut fixed = cycle;
-    fixed[3] = "  m: { operator: merge.add, inputs: { a: c/count, b: { from: s/y, trigger: false } } }";
+    fixed[3] =
+        "  m: { operator: merge.add, inputs: { a: c/count, b: { from: s/y, trigger: false } } }";
     checked(&fixed);
     let mut fixed = cycle;
     fixed[4] = "  s: { operator: transform.scale, rate_hz: 5, inputs: { x: m/sum }, config: { factor: 1 } }";
@@ -413,7 +600,11 @@ fn cycles_without_delay() {
 
     // A self-loop, and a longer cycle named in data-flow order.
     expect(
-        &["graph: g", "nodes:", "  s: { operator: transform.scale, inputs: { x: s/y }, config: { factor: 1 } }"],
+        &[
+            "graph: g",
+            "nodes:",
+            "  s: { operator: transform.scale, inputs: { x: s/y }, config: { factor: 1 } }",
+        ],
         &[(3, 45, "cycle with no delay: s -> s")],
     );
     expect(
@@ -467,11 +658,18 @@ fn input_deadlines() {
             "  n: { operator: sink.log, inputs: { value: { from: c/count, deadline_ms: 16.7 } } }",
         ],
         &[
-            (4, 75, "input `value` of `l` has deadline_ms 10 but `c` publishes every 16.667 ms (60 Hz): every sample would be late"),
+            (
+                4,
+                75,
+                "input `value` of `l` has deadline_ms 10 but `c` publishes every 16.667 ms (60 Hz): every sample would be late",
+            ),
             (5, 75, "impossible deadline_ms -3 for input `value` of `m`"),
         ],
     );
-    assert_eq!(all[0].help.as_deref(), Some("use deadline_ms of at least 16.667, or raise `rate_hz` of `c`"));
+    assert_eq!(
+        all[0].help.as_deref(),
+        Some("use deadline_ms of at least 16.667, or raise `rate_hz` of `c`")
+    );
 }
 
 #[test]
@@ -495,8 +693,14 @@ fn rt_priority_ready_timeout_and_queue() {
             (7, 69, "queue 2000 of input `value` of `m` is out of range"),
         ],
     );
-    assert_eq!(all[0].help.as_deref(), Some("use a SCHED_FIFO priority from 1 to 99"));
-    assert_eq!(all[3].help.as_deref(), Some("use a queue of 1 to 1024 samples"));
+    assert_eq!(
+        all[0].help.as_deref(),
+        Some("use a SCHED_FIFO priority from 1 to 99")
+    );
+    assert_eq!(
+        all[3].help.as_deref(),
+        Some("use a queue of 1 to 1024 samples")
+    );
 }
 
 #[test]
@@ -510,19 +714,42 @@ fn hosts() {
         ],
         &[(3, 52, "host `nuc` is not declared")],
     );
-    assert!(all[0].help.as_deref().unwrap().starts_with("declare it under `hosts:`"));
+    assert!(
+        all[0]
+            .help
+            .as_deref()
+            .unwrap()
+            .starts_with("declare it under `hosts:`")
+    );
 
     let all = expect(
-        &["graph: g", "hosts: { nuc: {} }", "nodes:", "  c: { operator: source.counter, rate_hz: 1 }", "  d: { operator: source.counter, rate_hz: 1, host: nux }"],
+        &[
+            "graph: g",
+            "hosts: { nuc: {} }",
+            "nodes:",
+            "  c: { operator: source.counter, rate_hz: 1 }",
+            "  d: { operator: source.counter, rate_hz: 1, host: nux }",
+        ],
         &[(5, 52, "unknown host `nux`")],
     );
-    assert_eq!(all[0].help.as_deref(), Some("did you mean `nuc`? hosts of this graph: `nuc`"));
+    assert_eq!(
+        all[0].help.as_deref(),
+        Some("did you mean `nuc`? hosts of this graph: `nuc`")
+    );
 
     let all = expect(
-        &["graph: g", "hosts: { nuc: {}, workstation: {} }", "nodes:", "  c: { operator: source.counter, rate_hz: 1 }"],
+        &[
+            "graph: g",
+            "hosts: { nuc: {}, workstation: {} }",
+            "nodes:",
+            "  c: { operator: source.counter, rate_hz: 1 }",
+        ],
         &[(4, 3, "node `c` has no `host`, and the graph has several")],
     );
-    assert_eq!(all[0].help.as_deref(), Some("add `host:` with one of `nuc`, `workstation`"));
+    assert_eq!(
+        all[0].help.as_deref(),
+        Some("add `host:` with one of `nuc`, `workstation`")
+    );
 }
 
 #[test]
@@ -535,8 +762,16 @@ fn nodes_that_never_step() {
             "  l: { operator: sink.log, inputs: { value: { from: c/count, trigger: false } } }",
         ],
         &[
-            (3, 3, "node `c` never steps: it has no `rate_hz` and no input that triggers it"),
-            (4, 3, "node `l` never steps: it has no `rate_hz` and no input that triggers it"),
+            (
+                3,
+                3,
+                "node `c` never steps: it has no `rate_hz` and no input that triggers it",
+            ),
+            (
+                4,
+                3,
+                "node `l` never steps: it has no `rate_hz` and no input that triggers it",
+            ),
         ],
     );
 }
@@ -555,12 +790,16 @@ fn every_error_is_reported_at_once() {
         ],
         &[
             (1, 8, "invalid graph name `_g`"),
-            (4, 25, "unknown operator kind `source.countr`"),
+            (4, 20, "unknown operator kind `source.countr`"),
             (4, 55, "impossible rate_hz 0 for node `cam`"),
-            (5, 61, "cycle with no delay: m -> s -> m"),
-            (6, 6, "invalid config for `transform.scale`: missing field `factor`"),
-            (6, 42, "unknown host `nux`"),
-            (7, 77, "queue 0 of input `value` of `l` is out of range"),
+            (5, 64, "cycle with no delay: m -> s -> m"),
+            (
+                6,
+                6,
+                "invalid config for `transform.scale`: missing field `factor`",
+            ),
+            (6, 41, "unknown host `nux`"),
+            (7, 76, "queue 0 of input `value` of `l` is out of range"),
         ],
     );
 }
@@ -581,7 +820,11 @@ impl Rng {
     }
 
     fn below(&mut self, n: usize) -> usize {
-        if n == 0 { 0 } else { (self.next() % n as u64) as usize }
+        if n == 0 {
+            0
+        } else {
+            (self.next() % n as u64) as usize
+        }
     }
 }
 
@@ -598,7 +841,11 @@ fn mutate(rng: &mut Rng, text: &[u8], seeds: &[Vec<u8>]) -> Vec<u8> {
                 t.drain(at.min(t.len())..end);
             }
             1 => {
-                let b = if rng.below(4) == 0 { rng.next() as u8 } else { INTERESTING[rng.below(INTERESTING.len())] };
+                let b = if rng.below(4) == 0 {
+                    rng.next() as u8
+                } else {
+                    INTERESTING[rng.below(INTERESTING.len())]
+                };
                 t.insert(at, b);
             }
             2 if at < t.len() => t[at] = INTERESTING[rng.below(INTERESTING.len())],
@@ -657,15 +904,24 @@ fn mutated_graphs_never_panic_and_always_explain() {
     let mut run = |bytes: &[u8]| {
         let text = String::from_utf8_lossy(bytes).into_owned();
         let lines = text.split('\n').count();
-        let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| load_and_check(&text)));
-        let Ok(result) = result else { panic!("load or check panicked on:\n{text}") };
+        let result =
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| load_and_check(&text)));
+        let Ok(result) = result else {
+            panic!("load or check panicked on:\n{text}")
+        };
         cases += 1;
         if let Err(diags) = result {
             failures += 1;
-            assert!(!diags.is_empty(), "an error without diagnostics for:\n{text}");
+            assert!(
+                !diags.is_empty(),
+                "an error without diagnostics for:\n{text}"
+            );
             for d in &diags {
                 assert!(d.line >= 1 && d.col >= 1, "{d}\nfor:\n{text}");
-                assert!(d.line <= lines + 1, "{d} is past the end ({lines} lines) of:\n{text}");
+                assert!(
+                    d.line <= lines + 1,
+                    "{d} is past the end ({lines} lines) of:\n{text}"
+                );
                 assert!(!d.message.is_empty(), "empty message for:\n{text}");
             }
         }
@@ -688,8 +944,16 @@ fn mutated_graphs_never_panic_and_always_explain() {
 #[test]
 fn deep_nesting_through_check() {
     let cases = [
-        format!("graph: g\nnodes:\n  a: {{ operator: sink.log, config: {} }}\n", "[".repeat(100_000)),
-        format!("graph: g\nnodes:\n  a:\n    config:\n{}", (0..1500).map(|i| format!("{}- k:\n", " ".repeat(6 + 2 * i))).collect::<String>()),
+        format!(
+            "graph: g\nnodes:\n  a: {{ operator: sink.log, config: {} }}\n",
+            "[".repeat(100_000)
+        ),
+        format!(
+            "graph: g\nnodes:\n  a:\n    config:\n{}",
+            (0..1500)
+                .map(|i| format!("{}- k:\n", " ".repeat(6 + 2 * i)))
+                .collect::<String>()
+        ),
     ];
     for text in cases {
         let e = load_and_check(&text).unwrap_err();
@@ -703,5 +967,11 @@ fn deep_nesting_through_check() {
         "]".repeat(depth)
     );
     let e = load_and_check(&text).unwrap_err();
-    assert!(e.iter().any(|d| d.message.starts_with("invalid config for `sink.log` at `config.prefix`")), "{}", render_diagnostics(&e));
+    assert!(
+        e.iter().any(|d| d
+            .message
+            .starts_with("invalid config for `sink.log` at `config.prefix`")),
+        "{}",
+        render_diagnostics(&e)
+    );
 }

@@ -38,7 +38,9 @@ fn k(s: &str) -> PathSegment {
 }
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/graphs").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data/graphs")
+        .join(name)
 }
 
 #[test]
@@ -62,15 +64,26 @@ fn fixtures_load() {
 #[test]
 fn unknown_node_field_at_its_key_with_accepted_fields() {
     let d = single(
-        &["graph: g", "nodes:", "  cam:", "    operator: source.counter", "    rate: 5"],
+        &[
+            "graph: g",
+            "nodes:",
+            "  cam:",
+            "    operator: source.counter",
+            "    rate: 5",
+        ],
         (5, 5),
         "unknown field `rate`",
     );
     let help = d.help.as_deref().unwrap();
     assert!(help.starts_with("did you mean `rate_hz`?"), "{help}");
-    assert!(help.contains("`operator`, `exe`, `host`, `rate_hz`, `deadline_ms`"), "{help}");
     assert!(
-        d.to_string().starts_with("g.yaml:5:5: error: unknown field `rate`\n  help: did you mean `rate_hz`?"),
+        help.contains("`operator`, `exe`, `host`, `rate_hz`, `deadline_ms`"),
+        "{help}"
+    );
+    assert!(
+        d.to_string().starts_with(
+            "g.yaml:5:5: error: unknown field `rate`\n  help: did you mean `rate_hz`?"
+        ),
         "{d}"
     );
 }
@@ -79,9 +92,21 @@ fn unknown_node_field_at_its_key_with_accepted_fields() {
 fn unknown_top_level_field_and_missing_required_fields() {
     let all = errors(&["grpah: g", "nodes: {}"]);
     assert_eq!(all.len(), 2, "{}", render(&all));
-    assert_eq!((all[0].line, all[0].col, all[0].message.as_str()), (1, 1, "missing field `graph`"));
-    assert_eq!((all[1].line, all[1].col, all[1].message.as_str()), (1, 1, "unknown field `grpah`"));
-    assert!(all[1].help.as_deref().unwrap().contains("did you mean `graph`?"));
+    assert_eq!(
+        (all[0].line, all[0].col, all[0].message.as_str()),
+        (1, 1, "missing field `graph`")
+    );
+    assert_eq!(
+        (all[1].line, all[1].col, all[1].message.as_str()),
+        (1, 1, "unknown field `grpah`")
+    );
+    assert!(
+        all[1]
+            .help
+            .as_deref()
+            .unwrap()
+            .contains("did you mean `graph`?")
+    );
 
     let d = single(&["# comment", "graph: g"], (2, 1), "missing field `nodes`");
     assert!(d.help.unwrap().contains("nodes:"));
@@ -90,24 +115,41 @@ fn unknown_top_level_field_and_missing_required_fields() {
 #[test]
 fn unknown_input_field_in_map_form() {
     let d = single(
-        &["graph: g", "nodes:", "  log:", "    operator: sink.log", "    inputs:", "      value: { from: a/b, deadlin_ms: 5 }"],
+        &[
+            "graph: g",
+            "nodes:",
+            "  log:",
+            "    operator: sink.log",
+            "    inputs:",
+            "      value: { from: a/b, deadlin_ms: 5 }",
+        ],
         (6, 27),
         "unknown field `deadlin_ms`",
     );
     assert_eq!(
         d.help.as_deref(),
-        Some("did you mean `deadline_ms`? expected one of `from`, `deadline_ms`, `trigger`, `queue`")
+        Some(
+            "did you mean `deadline_ms`? expected one of `from`, `deadline_ms`, `trigger`, `queue`"
+        )
     );
 }
 
 #[test]
 fn unknown_rt_field() {
     let d = single(
-        &["graph: g", "nodes:", "  cam:", "    rt: { priority: 5, prio: 3 }"],
+        &[
+            "graph: g",
+            "nodes:",
+            "  cam:",
+            "    rt: { priority: 5, prio: 3 }",
+        ],
         (4, 24),
         "unknown field `prio`",
     );
-    assert_eq!(d.help.as_deref(), Some("did you mean `priority`? expected one of `priority`, `cpu`, `lock_memory`"));
+    assert_eq!(
+        d.help.as_deref(),
+        Some("did you mean `priority`? expected one of `priority`, `cpu`, `lock_memory`")
+    );
 }
 
 #[test]
@@ -117,7 +159,10 @@ fn wrong_type_at_the_value() {
         (4, 14),
         "wrong type for `nodes.cam.rate_hz`: string \"fast\"",
     );
-    assert_eq!(d.help.as_deref(), Some("expected a number of steps per second, above 0 and at most 10000"));
+    assert_eq!(
+        d.help.as_deref(),
+        Some("expected a number of steps per second, above 0 and at most 10000")
+    );
 }
 
 #[test]
@@ -127,13 +172,22 @@ fn unknown_enum_value() {
         (4, 14),
         "unknown value `sometimes` for `nodes.cam.on_miss`",
     );
-    assert_eq!(d.help.as_deref(), Some("expected one of `warn`, `hold`, `stop`"));
+    assert_eq!(
+        d.help.as_deref(),
+        Some("expected one of `warn`, `hold`, `stop`")
+    );
 }
 
 #[test]
 fn missing_field_at_its_map() {
     let d = single(
-        &["graph: g", "nodes:", "  log:", "    inputs:", "      x: { deadline_ms: 5 }"],
+        &[
+            "graph: g",
+            "nodes:",
+            "  log:",
+            "    inputs:",
+            "      x: { deadline_ms: 5 }",
+        ],
         (5, 10),
         "missing field `from` in `nodes.log.inputs.x`",
     );
@@ -158,7 +212,10 @@ fn errors_in_several_nodes_are_all_reported() {
         "    restart: { policy: sometimes }",
         "color: blue",
     ]);
-    let got: Vec<(usize, usize, &str)> = all.iter().map(|d| (d.line, d.col, d.message.as_str())).collect();
+    let got: Vec<(usize, usize, &str)> = all
+        .iter()
+        .map(|d| (d.line, d.col, d.message.as_str()))
+        .collect();
     assert_eq!(
         got,
         [
@@ -166,17 +223,34 @@ fn errors_in_several_nodes_are_all_reported() {
             (6, 11, "wrong type for `nodes.a.spin`: string \"yes\""),
             (8, 5, "unknown field `operatr`"),
             (9, 45, "wrong type for `nodes.c.inputs.value`: integer `5`"),
-            (12, 21, "invalid value for `nodes.d.rt.priority`: integer `300`"),
-            (13, 24, "unknown value `sometimes` for `nodes.d.restart.policy`"),
+            (
+                12,
+                21,
+                "invalid value for `nodes.d.rt.priority`: integer `300`"
+            ),
+            (
+                13,
+                24,
+                "unknown value `sometimes` for `nodes.d.restart.policy`"
+            ),
             (14, 1, "unknown field `color`"),
         ],
         "{}",
         render(&all)
     );
     assert_eq!(all[1].help.as_deref(), Some("expected a boolean"));
-    assert_eq!(all[3].help.as_deref(), Some("expected `node/output` or a map with `from`, `deadline_ms`, `trigger`, `queue`"));
-    assert_eq!(all[4].help.as_deref(), Some("expected an integer from 1 to 99 (SCHED_FIFO priority)"));
-    assert_eq!(all[5].help.as_deref(), Some("expected one of `never`, `on_failure`, `always`"));
+    assert_eq!(
+        all[3].help.as_deref(),
+        Some("expected `node/output` or a map with `from`, `deadline_ms`, `trigger`, `queue`")
+    );
+    assert_eq!(
+        all[4].help.as_deref(),
+        Some("expected an integer from 1 to 99 (SCHED_FIFO priority)")
+    );
+    assert_eq!(
+        all[5].help.as_deref(),
+        Some("expected one of `never`, `on_failure`, `always`")
+    );
 }
 
 #[test]
@@ -188,7 +262,10 @@ fn duplicate_node_ids_inputs_and_keys() {
         "  log: { operator: sink.log, inputs: { value: cam/count, value: cam/other } }",
         "  cam: { operator: source.counter, rate_hz: 2, config: { a: 1, a: 2 } }",
     ]);
-    let got: Vec<(usize, usize, &str)> = all.iter().map(|d| (d.line, d.col, d.message.as_str())).collect();
+    let got: Vec<(usize, usize, &str)> = all
+        .iter()
+        .map(|d| (d.line, d.col, d.message.as_str()))
+        .collect();
     assert_eq!(
         got,
         [
@@ -209,11 +286,26 @@ fn duplicate_node_ids_inputs_and_keys() {
 
 #[test]
 fn document_shape_errors() {
-    single(&["graph: g", "nodes: {}", "---", "graph: h"], (3, 1), "a graph file holds one YAML document, this is a second one");
-    single(&["- a", "- b"], (1, 1), "the top level of a graph file must be a map, found a sequence");
-    single(&["just text"], (1, 1), "the top level of a graph file must be a map, found a string");
+    single(
+        &["graph: g", "nodes: {}", "---", "graph: h"],
+        (3, 1),
+        "a graph file holds one YAML document, this is a second one",
+    );
+    single(
+        &["- a", "- b"],
+        (1, 1),
+        "the top level of a graph file must be a map, found a sequence",
+    );
+    single(
+        &["just text"],
+        (1, 1),
+        "the top level of a graph file must be a map, found a string",
+    );
     let d = load_str(Path::new("g.yaml"), "").unwrap_err();
-    assert_eq!((d[0].line, d[0].col, d[0].message.as_str()), (1, 1, "the file is empty"));
+    assert_eq!(
+        (d[0].line, d[0].col, d[0].message.as_str()),
+        (1, 1, "the file is empty")
+    );
     let d = load_str(Path::new("g.yaml"), "# nothing but a comment\n").unwrap_err();
     assert_eq!(d[0].message, "the file is empty");
 }
@@ -235,19 +327,33 @@ fn syntax_errors_have_positions() {
 
 #[test]
 fn unsupported_tags() {
-    let d = single(&["graph: g", "nodes: { a: { config: !custom 3 } }"], (2, 23), "unsupported tag `!custom`");
+    let d = single(
+        &["graph: g", "nodes: { a: { config: !custom 3 } }"],
+        (2, 23),
+        "unsupported tag `!custom`",
+    );
     assert!(d.help.unwrap().contains("!!str"));
 }
 
 #[test]
 fn non_finite_floats_in_config_are_refused() {
     single(
-        &["graph: g", "nodes:", "  s:", "    operator: transform.scale", "    config: { factor: .inf }"],
+        &[
+            "graph: g",
+            "nodes:",
+            "  s:",
+            "    operator: transform.scale",
+            "    config: { factor: .inf }",
+        ],
         (5, 23),
         "`.inf` cannot be stored here: JSON values have no infinity or NaN",
     );
     // In typed fields they load (the checker refuses impossible rates).
-    let g = load_str(Path::new("g.yaml"), "graph: g\nnodes: { s: { rate_hz: .nan } }\n").unwrap();
+    let g = load_str(
+        Path::new("g.yaml"),
+        "graph: g\nnodes: { s: { rate_hz: .nan } }\n",
+    )
+    .unwrap();
     assert!(g.spec.nodes["s"].rate_hz.unwrap().is_nan());
 }
 
@@ -265,7 +371,11 @@ fn core_schema_scalars_and_lenient_strings() {
         serde_json::json!({"q": "12", "h": 16, "o": 8, "n": null, "b": true, "f": -15.0, "s": "true"})
     );
     // A quoted boolean is a string, not a boolean.
-    single(&["graph: g", "nodes: { a: { spin: 'true' } }"], (2, 21), "wrong type for `nodes.a.spin`: string \"true\"");
+    single(
+        &["graph: g", "nodes: { a: { spin: 'true' } }"],
+        (2, 21),
+        "wrong type for `nodes.a.spin`: string \"true\"",
+    );
 }
 
 #[test]
@@ -283,7 +393,10 @@ fn positions_for_paths() {
     past.push(Index(9));
     assert_eq!(g.position(&past), (29, 9));
     // A string-form input has no `from` key: its value is the position.
-    assert_eq!(g.position(&[k("nodes"), k("scale"), k("inputs"), k("x"), k("from")]), (12, 10));
+    assert_eq!(
+        g.position(&[k("nodes"), k("scale"), k("inputs"), k("x"), k("from")]),
+        (12, 10)
+    );
 }
 
 #[test]
@@ -306,19 +419,27 @@ fn size_cap() {
 fn unreadable_and_non_utf8_files() {
     let d = load_file(Path::new("/nonexistent/dexflow/graph.yaml")).unwrap_err();
     assert_eq!((d[0].line, d[0].col), (1, 1));
-    assert!(d[0].message.starts_with("cannot open the graph file"), "{}", d[0]);
+    assert!(
+        d[0].message.starts_with("cannot open the graph file"),
+        "{}",
+        d[0]
+    );
 
     let dir = temp_dir("utf8");
     let path = dir.join("bad.yaml");
     std::fs::write(&path, b"graph: g\nnodes: \xff\n").unwrap();
     let d = load_file(&path).unwrap_err();
-    assert_eq!((d[0].line, d[0].col, d[0].message.as_str()), (2, 8, "the graph file is not valid UTF-8 text"));
+    assert_eq!(
+        (d[0].line, d[0].col, d[0].message.as_str()),
+        (2, 8, "the graph file is not valid UTF-8 text")
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn alias_bombs_are_refused() {
-    let mut bomb = String::from("graph: g\nnodes: {}\nrecord:\n  a0: &a0 [x, x, x, x, x, x, x, x, x, x]\n");
+    let mut bomb =
+        String::from("graph: g\nnodes: {}\nrecord:\n  a0: &a0 [x, x, x, x, x, x, x, x, x, x]\n");
     for i in 1..9 {
         let refs = vec![format!("*a{}", i - 1); 10].join(", ");
         bomb.push_str(&format!("  a{i}: &a{i} [{refs}]\n"));
@@ -335,7 +456,9 @@ fn deep_nesting_does_not_overflow() {
         format!("graph: g\nnodes: {}", "[".repeat(100_000)),
         format!("graph: g\nnodes: {}", "{a: ".repeat(100_000)),
         format!("graph: g\nrecord:\n{}", "- ".repeat(100_000)),
-        (0..2000).map(|i| format!("{}k:\n", " ".repeat(i))).collect(),
+        (0..2000)
+            .map(|i| format!("{}k:\n", " ".repeat(i)))
+            .collect(),
     ] {
         let d = load_str(Path::new("g.yaml"), &deep).unwrap_err();
         assert!(d[0].message.contains("nested"), "{}", d[0]);
@@ -343,7 +466,8 @@ fn deep_nesting_does_not_overflow() {
 }
 
 fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("dexflow-graph-load-{}-{name}", std::process::id()));
+    let dir =
+        std::env::temp_dir().join(format!("dexflow-graph-load-{}-{name}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     dir
 }

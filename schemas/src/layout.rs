@@ -44,7 +44,12 @@ macro_rules! layout {
 /// Layouts of every message type, dependencies first.
 pub fn layouts() -> Vec<TypeLayout> {
     vec![
-        layout!(Header { seq: "u64", capture_ns: "u64", origin_ns: "u64", publish_ns: "u64" }),
+        layout!(Header {
+            seq: "u64",
+            capture_ns: "u64",
+            origin_ns: "u64",
+            publish_ns: "u64"
+        }),
         layout!(FrameName { bytes: "[u8; 32]" }),
         layout!(Pose {
             header: "dexflow.Header.v1",
@@ -61,7 +66,12 @@ pub fn layouts() -> Vec<TypeLayout> {
             positions: "[[f32; 3]; 21]",
             orientations: "[[f32; 4]; 21]",
         }),
-        layout!(Intrinsics { fx: "f64", fy: "f64", cx: "f64", cy: "f64" }),
+        layout!(Intrinsics {
+            fx: "f64",
+            fy: "f64",
+            cx: "f64",
+            cy: "f64"
+        }),
         layout!(RgbdHeader {
             header: "dexflow.Header.v1",
             frame_id: "dexflow.FrameName.v1",
@@ -75,7 +85,10 @@ pub fn layouts() -> Vec<TypeLayout> {
             depth_scale_m: "f64",
             intrinsics: "dexflow.Intrinsics.v1",
         }),
-        layout!(ColoredPoint { xyz: "[f32; 3]", rgb: "[f32; 3]" }),
+        layout!(ColoredPoint {
+            xyz: "[f32; 3]",
+            rgb: "[f32; 3]"
+        }),
         layout!(PointCloudHeader {
             header: "dexflow.Header.v1",
             frame_id: "dexflow.FrameName.v1",
@@ -133,7 +146,9 @@ mod tests {
             "u16" => 2,
             "u32" | "f32" => 4,
             "u64" | "f64" => 8,
-            other => *known.get(other).unwrap_or_else(|| panic!("unknown type {other}")),
+            other => *known
+                .get(other)
+                .unwrap_or_else(|| panic!("unknown type {other}")),
         }
     }
 
@@ -149,7 +164,13 @@ mod tests {
                 end = f.offset + size_of_ty(f.ty, &known);
             }
             // Only tail padding up to the alignment may remain uncovered.
-            assert!(l.size - end < l.align, "{}: {} of {} bytes covered", l.type_name, end, l.size);
+            assert!(
+                l.size - end < l.align,
+                "{}: {} of {} bytes covered",
+                l.type_name,
+                end,
+                l.size
+            );
             known.insert(l.type_name, l.size);
         }
     }

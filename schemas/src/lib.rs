@@ -168,6 +168,9 @@ mod tests {
             assert!(l.type_name.starts_with("dexflow."), "{}", l.type_name);
             assert!(l.type_name.contains(".v"), "{}", l.type_name);
         }
-        assert_eq!(slice_message_type_name::<RgbdFrame>(), "dexflow.RgbdHeader.v1[u8]");
+        assert_eq!(
+            slice_message_type_name::<RgbdFrame>(),
+            "dexflow.RgbdHeader.v1[u8]"
+        );
     }
 }

@@ -125,7 +125,11 @@ impl RgbdHeader {
     }
     /// Bytes of the depth image, 0 without depth.
     pub fn depth_len(&self) -> usize {
-        if self.has_depth == 1 { self.width as usize * self.height as usize * 2 } else { 0 }
+        if self.has_depth == 1 {
+            self.width as usize * self.height as usize * 2
+        } else {
+            0
+        }
     }
     /// Slice length needed for a frame of this size with depth.
     pub fn max_len(width: u32, height: u32) -> usize {
@@ -275,7 +279,15 @@ pub struct ActionChunk {
     pub actions: [[f32; ACTION_DIM]; MAX_ACTION_HORIZON],
 }
 
-stamped!(Pose, HandJoints, RgbdHeader, PointCloudHeader, RobotState, RobotCommand, ActionChunk);
+stamped!(
+    Pose,
+    HandJoints,
+    RgbdHeader,
+    PointCloudHeader,
+    RobotState,
+    RobotCommand,
+    ActionChunk
+);
 
 impl Message for Pose {}
 impl Message for HandJoints {}

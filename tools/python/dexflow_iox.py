@@ -31,6 +31,7 @@ __all__ = [
     "iceoryx_config",
     "load_layouts",
     "load_types",
+    "remove_domain_counter_if_unused",
     "to_dict",
 ]
 
@@ -294,6 +295,31 @@ def iceoryx_config(iox2: Any) -> Any:
         if got != prefix:
             raise RuntimeError(f"iceoryx2 did not take the prefix {prefix!r} (it has {got!r})")
     return config
+
+
+def remove_domain_counter_if_unused(iox2: Any, config: Any) -> None:
+    """Removes the iceoryx2 node counter of a `DEXFLOW_IOX_PREFIX` domain when no node of it is
+    left, as `dexflow run` does on exit (a node's own files go with it; this 16-byte segment,
+    `<prefix>..._node.<version>.global_mgmt` in /dev/shm, outlives every node). Call it after the
+    last port and node of this process are gone. Does nothing for the default prefix."""
+    prefix = os.environ.get(PREFIX_ENV)
+    if not prefix:
+        return
+    try:
+        if iox2.Node.list(iox2.ServiceType.Ipc, config):
+            return
+    except Exception:  # cannot tell: leave it
+        return
+    try:
+        names = os.listdir("/dev/shm")
+    except OSError:
+        return
+    for n in names:
+        if n.startswith(prefix) and n.endswith(".global_mgmt") and "_node." in n:
+            try:
+                os.unlink(os.path.join("/dev/shm", n))
+            except OSError:
+                pass
 
 
 if __name__ == "__main__":

@@ -177,8 +177,9 @@ def run(args: argparse.Namespace) -> dict:
             listener.delete()
         if subscriber is not None:
             subscriber.delete()
-        service = events = None
+        service = events = subscriber = listener = None
         del node
+        dexflow_iox.remove_domain_counter_if_unused(iox2, config)
     return state
 
 

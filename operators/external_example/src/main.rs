@@ -37,9 +37,17 @@ impl Operator for ScalePose {
             return Err(InitError::config("scale", "must be a finite number > 0"));
         }
         if c.origin_m.iter().any(|v| !v.is_finite()) {
-            return Err(InitError::config("origin_m", "must be three finite numbers"));
+            return Err(InitError::config(
+                "origin_m",
+                "must be three finite numbers",
+            ));
         }
-        Ok(Self { input: ports.queued_input("pose"), output: ports.output("pose"), scale: c.scale, origin: c.origin_m })
+        Ok(Self {
+            input: ports.queued_input("pose"),
+            output: ports.output("pose"),
+            scale: c.scale,
+            origin: c.origin_m,
+        })
     }
 
     fn step(&mut self, ctx: &mut Ctx<'_>) -> Result<Step, StepError> {

@@ -66,9 +66,17 @@ impl Operator for BlobSource {
     type State = ();
     fn new(config: BlobSourceConfig, ports: &mut PortDecl) -> Result<Self, InitError> {
         if config.bytes == 0 || config.bytes > 256 << 20 {
-            return Err(InitError::config("bytes", "must be 1..=268435456 (256 MiB)"));
+            return Err(InitError::config(
+                "bytes",
+                "must be 1..=268435456 (256 MiB)",
+            ));
         }
-        Ok(Self { out: ports.slice_output("blob", config.bytes), bytes: config.bytes, count: config.count, sent: 0 })
+        Ok(Self {
+            out: ports.slice_output("blob", config.bytes),
+            bytes: config.bytes,
+            count: config.count,
+            sent: 0,
+        })
     }
     fn step(&mut self, ctx: &mut Ctx<'_>) -> Result<Step, StepError> {
         if self.count != 0 && self.sent >= self.count {
@@ -111,7 +119,10 @@ impl Operator for BlobSink {
     type State = ();
     fn new(config: BlobSinkConfig, ports: &mut PortDecl) -> Result<Self, InitError> {
         if !(config.report_s >= 0.0 && config.report_s.is_finite()) {
-            return Err(InitError::config("report_s", "must be a finite number >= 0"));
+            return Err(InitError::config(
+                "report_s",
+                "must be a finite number >= 0",
+            ));
         }
         Ok(Self {
             input: ports.slice_input("blob"),
@@ -125,7 +136,11 @@ impl Operator for BlobSink {
         if let Some((h, bytes)) = ctx.fresh_slice(&self.input) {
             let now = dexflow_runtime::clock::now_ns();
             self.latency.record(now.saturating_sub(h.header.publish_ns));
-            if bytes.iter().step_by(4096).any(|&b| u32::from(b) != h.pattern) {
+            if bytes
+                .iter()
+                .step_by(4096)
+                .any(|&b| u32::from(b) != h.pattern)
+            {
                 self.corrupt += 1;
             }
         }

@@ -43,7 +43,12 @@ impl Operator for Fault {
         if !(c.slow_ms >= 0.0 && c.slow_ms.is_finite()) {
             return Err(InitError::config("slow_ms", "must be a finite number >= 0"));
         }
-        Ok(Self { input: ports.optional_input("pose"), out: ports.output("pose"), c, steps: 0 })
+        Ok(Self {
+            input: ports.optional_input("pose"),
+            out: ports.output("pose"),
+            c,
+            steps: 0,
+        })
     }
     fn start(&mut self) -> Result<(), InitError> {
         std::thread::sleep(std::time::Duration::from_millis(self.c.start_delay_ms));

@@ -7,4 +7,6 @@ mod pose;
 
 pub use blob::{Blob, BlobSink, BlobSinkConfig, BlobSource, BlobSourceConfig};
 pub use fault::{Fault, FaultConfig};
-pub use pose::{PoseRelay, PoseRelayConfig, PoseSink, PoseSinkConfig, PoseSource, PoseSourceConfig};
+pub use pose::{
+    PoseRelay, PoseRelayConfig, PoseSink, PoseSinkConfig, PoseSource, PoseSourceConfig,
+};

@@ -58,7 +58,10 @@ impl PoseSource {
     pub fn pose_at(radius: f64, revolutions_hz: f64, t_ns: u64) -> ([f64; 3], [f64; 4]) {
         let a = 2.0 * core::f64::consts::PI * revolutions_hz * (t_ns as f64 * 1e-9);
         let yaw = a + core::f64::consts::FRAC_PI_2;
-        ([radius * a.cos(), radius * a.sin(), 0.0], [0.0, 0.0, (yaw / 2.0).sin(), (yaw / 2.0).cos()])
+        (
+            [radius * a.cos(), radius * a.sin(), 0.0],
+            [0.0, 0.0, (yaw / 2.0).sin(), (yaw / 2.0).cos()],
+        )
     }
 }
 
@@ -68,7 +71,10 @@ impl Operator for PoseSource {
     type State = u64;
     fn new(c: PoseSourceConfig, ports: &mut PortDecl) -> Result<Self, InitError> {
         if !(c.radius_m.is_finite() && c.revolutions_hz.is_finite()) {
-            return Err(InitError::config("radius_m", "radius_m and revolutions_hz must be finite"));
+            return Err(InitError::config(
+                "radius_m",
+                "radius_m and revolutions_hz must be finite",
+            ));
         }
         Ok(Self {
             out: ports.output("pose"),
@@ -88,7 +94,8 @@ impl Operator for PoseSource {
         if self.t0 == 0 {
             self.t0 = ctx.now_ns();
         }
-        let (position, orientation) = Self::pose_at(self.radius, self.omega, ctx.now_ns() - self.t0);
+        let (position, orientation) =
+            Self::pose_at(self.radius, self.omega, ctx.now_ns() - self.t0);
         let mut p = Pose::zeroed();
         p.frame_id = self.frame;
         p.child_frame_id = self.child;
@@ -129,9 +136,16 @@ impl Operator for PoseRelay {
     type State = ();
     fn new(c: PoseRelayConfig, ports: &mut PortDecl) -> Result<Self, InitError> {
         if c.offset_m.iter().any(|v| !v.is_finite()) {
-            return Err(InitError::config("offset_m", "must be three finite numbers"));
+            return Err(InitError::config(
+                "offset_m",
+                "must be three finite numbers",
+            ));
         }
-        Ok(Self { input: ports.queued_input("pose"), out: ports.output("pose"), offset: c.offset_m })
+        Ok(Self {
+            input: ports.queued_input("pose"),
+            out: ports.output("pose"),
+            offset: c.offset_m,
+        })
     }
     fn step(&mut self, ctx: &mut Ctx<'_>) -> Result<Step, StepError> {
         let mut result = Ok(());
@@ -144,7 +158,11 @@ impl Operator for PoseRelay {
             }
             // Keep the upstream stamps: this hop adds no new measurement.
             q.header.capture_ns = p.header.capture_ns;
-            q.header.origin_ns = if p.header.origin_ns != 0 { p.header.origin_ns } else { p.header.capture_ns };
+            q.header.origin_ns = if p.header.origin_ns != 0 {
+                p.header.origin_ns
+            } else {
+                p.header.capture_ns
+            };
             if result.is_ok() {
                 result = ctx.send(out, &q);
             }
@@ -184,7 +202,10 @@ impl Operator for PoseSink {
     type State = ();
     fn new(c: PoseSinkConfig, ports: &mut PortDecl) -> Result<Self, InitError> {
         if !(c.report_s >= 0.0 && c.report_s.is_finite()) {
-            return Err(InitError::config("report_s", "must be a finite number >= 0"));
+            return Err(InitError::config(
+                "report_s",
+                "must be a finite number >= 0",
+            ));
         }
         Ok(Self {
             input: ports.queued_input("pose"),
@@ -214,12 +235,22 @@ impl Operator for PoseSink {
     fn housekeeping(&mut self) {
         let now = dexflow_runtime::clock::now_ns();
         if self.print {
-            println!("poses received={} seq={:?} gaps={}", self.received, self.last_seq, self.gaps);
+            println!(
+                "poses received={} seq={:?} gaps={}",
+                self.received, self.last_seq, self.gaps
+            );
         }
         if self.report_ns > 0 && now - self.last_report_ns >= self.report_ns {
             self.last_report_ns = now;
             let s = self.e2e.summary();
-            println!("pose end-to-end: n={} p50={}us p99={}us max={}us gaps={}", s.count, s.p50 / 1000, s.p99 / 1000, s.max / 1000, self.gaps);
+            println!(
+                "pose end-to-end: n={} p50={}us p99={}us max={}us gaps={}",
+                s.count,
+                s.p50 / 1000,
+                s.p99 / 1000,
+                s.max / 1000,
+                self.gaps
+            );
         }
     }
 }

@@ -66,18 +66,29 @@ pub fn check_file(path: &Path, catalog: &dyn Catalog) -> Result<CheckedGraph, Ve
 /// assert_eq!(errors[0].to_string(), "g.yaml:3:18: error: unknown operator kind `tock`\n  help: did you mean `tick`? known kinds: `tick`");
 /// ```
 pub fn check(graph: &LoadedGraph, catalog: &dyn Catalog) -> Result<CheckedGraph, Vec<Diagnostic>> {
-    let mut c = Checker { graph, diags: Vec::new() };
+    let mut c = Checker {
+        graph,
+        diags: Vec::new(),
+    };
     let spec = &graph.spec;
 
     if !valid_name(&spec.graph) {
-        c.error(c.at(&[key("graph")]), format!("invalid graph name `{}`", spec.graph), NAME_HELP);
+        c.error(
+            c.at(&[key("graph")]),
+            format!("invalid graph name `{}`", spec.graph),
+            NAME_HELP,
+        );
     }
     let hosts = c.hosts();
     let mut described: BTreeMap<&str, OperatorDescription> = BTreeMap::new();
     let mut exes: BTreeMap<&str, PathBuf> = BTreeMap::new();
     for (id, node) in &spec.nodes {
         if !valid_name(id) {
-            c.error(c.key_at(&node_path(id, &[])), format!("invalid node id `{id}`"), NAME_HELP);
+            c.error(
+                c.key_at(&node_path(id, &[])),
+                format!("invalid node id `{id}`"),
+                NAME_HELP,
+            );
         }
         c.timing(id, node);
         if let Some((description, exe)) = c.operator(id, node, catalog) {
@@ -101,22 +112,30 @@ pub fn check(graph: &LoadedGraph, catalog: &dyn Catalog) -> Result<CheckedGraph,
             let node = CheckedNode {
                 description: described.remove(id.as_str()).unwrap_or_default(),
                 exe: exes.remove(id.as_str()),
-                host: hosts.get(id.as_str()).cloned().unwrap_or_else(|| LOCAL_HOST.to_owned()),
+                host: hosts
+                    .get(id.as_str())
+                    .cloned()
+                    .unwrap_or_else(|| LOCAL_HOST.to_owned()),
             };
             (id.clone(), node)
         })
         .collect();
-    Ok(CheckedGraph { file: graph.file.clone(), spec: spec.clone(), nodes })
+    Ok(CheckedGraph {
+        file: graph.file.clone(),
+        spec: spec.clone(),
+        nodes,
+    })
 }
 
-const NAME_HELP: &str =
-    "use ASCII letters, digits, `_` and `-`, not starting with `_` (it becomes part of iceoryx2 service names)";
+const NAME_HELP: &str = "use ASCII letters, digits, `_` and `-`, not starting with `_` (it becomes part of iceoryx2 service names)";
 
 /// Whether `name` may be part of a service name.
 fn valid_name(name: &str) -> bool {
     !name.is_empty()
         && !name.starts_with('_')
-        && name.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
 }
 
 fn key(k: &str) -> PathSegment {
@@ -151,7 +170,8 @@ impl<'g> Checker<'g> {
     }
 
     fn error(&mut self, at: (usize, usize), message: String, help: impl Into<String>) {
-        self.diags.push(self.graph.diagnostic(at, message).with_help(help));
+        self.diags
+            .push(self.graph.diagnostic(at, message).with_help(help));
     }
 
     /// Resolves each node's host; reports nodes placed on hosts that do not exist.
@@ -183,7 +203,9 @@ impl<'g> Checker<'g> {
                 }
                 (Some(h), _) if declared.contains(&h.as_str()) => h.clone(),
                 (Some(h), _) => {
-                    let guess = closest(h, declared.iter().copied()).map(|c| format!("did you mean `{c}`? ")).unwrap_or_default();
+                    let guess = closest(h, declared.iter().copied())
+                        .map(|c| format!("did you mean `{c}`? "))
+                        .unwrap_or_default();
                     self.error(
                         self.at(&host_path),
                         format!("unknown host `{h}`"),
@@ -199,66 +221,68 @@ impl<'g> Checker<'g> {
 
     /// Rates, deadlines, RT priority, ready timeout and queue sizes.
     fn timing(&mut self, id: &str, node: &NodeSpec) {
-        if let Some(r) = node.rate_hz {
-            if !(r.is_finite() && r > 0.0 && r <= MAX_RATE_HZ) {
-                self.error(
-                    self.at(&node_path(id, &["rate_hz"])),
-                    format!("impossible rate_hz {r} for node `{id}`"),
-                    format!("use a finite rate above 0 and at most {MAX_RATE_HZ} Hz"),
-                );
-            }
+        if let Some(r) = node.rate_hz
+            && !(r.is_finite() && r > 0.0 && r <= MAX_RATE_HZ)
+        {
+            self.error(
+                self.at(&node_path(id, &["rate_hz"])),
+                format!("impossible rate_hz {r} for node `{id}`"),
+                format!("use a finite rate above 0 and at most {MAX_RATE_HZ} Hz"),
+            );
         }
-        if let Some(d) = node.deadline_ms {
-            if !(d.is_finite() && d > 0.0) {
+        if let Some(d) = node.deadline_ms
+            && !(d.is_finite() && d > 0.0)
+        {
+            self.error(
+                self.at(&node_path(id, &["deadline_ms"])),
+                format!("impossible deadline_ms {d} for node `{id}`"),
+                "use a finite number of milliseconds above 0",
+            );
+        }
+        if let Some(p) = node.rt.priority
+            && !(1..=99).contains(&p)
+        {
+            self.error(
+                self.at(&node_path(id, &["rt", "priority"])),
+                format!("rt.priority {p} of node `{id}` is out of range"),
+                "use a SCHED_FIFO priority from 1 to 99",
+            );
+        }
+        if let Some(t) = node.ready_timeout_s
+            && !(t.is_finite() && t > 0.0)
+        {
+            self.error(
+                self.at(&node_path(id, &["ready_timeout_s"])),
+                format!("impossible ready_timeout_s {t} for node `{id}`"),
+                "use a finite number of seconds above 0",
+            );
+        }
+        for (name, input) in &node.inputs {
+            if let Some(d) = input.deadline_ms
+                && !(d.is_finite() && d > 0.0)
+            {
                 self.error(
-                    self.at(&node_path(id, &["deadline_ms"])),
-                    format!("impossible deadline_ms {d} for node `{id}`"),
+                    self.at(&node_path(id, &["inputs", name, "deadline_ms"])),
+                    format!("impossible deadline_ms {d} for input `{name}` of `{id}`"),
                     "use a finite number of milliseconds above 0",
                 );
             }
-        }
-        if let Some(p) = node.rt.priority {
-            if !(1..=99).contains(&p) {
+            if let Some(q) = input.queue
+                && !(1..=MAX_QUEUE).contains(&q)
+            {
                 self.error(
-                    self.at(&node_path(id, &["rt", "priority"])),
-                    format!("rt.priority {p} of node `{id}` is out of range"),
-                    "use a SCHED_FIFO priority from 1 to 99",
+                    self.at(&node_path(id, &["inputs", name, "queue"])),
+                    format!("queue {q} of input `{name}` of `{id}` is out of range"),
+                    format!("use a queue of 1 to {MAX_QUEUE} samples"),
                 );
-            }
-        }
-        if let Some(t) = node.ready_timeout_s {
-            if !(t.is_finite() && t > 0.0) {
-                self.error(
-                    self.at(&node_path(id, &["ready_timeout_s"])),
-                    format!("impossible ready_timeout_s {t} for node `{id}`"),
-                    "use a finite number of seconds above 0",
-                );
-            }
-        }
-        for (name, input) in &node.inputs {
-            if let Some(d) = input.deadline_ms {
-                if !(d.is_finite() && d > 0.0) {
-                    self.error(
-                        self.at(&node_path(id, &["inputs", name, "deadline_ms"])),
-                        format!("impossible deadline_ms {d} for input `{name}` of `{id}`"),
-                        "use a finite number of milliseconds above 0",
-                    );
-                }
-            }
-            if let Some(q) = input.queue {
-                if !(1..=MAX_QUEUE).contains(&q) {
-                    self.error(
-                        self.at(&node_path(id, &["inputs", name, "queue"])),
-                        format!("queue {q} of input `{name}` of `{id}` is out of range"),
-                        format!("use a queue of 1 to {MAX_QUEUE} samples"),
-                    );
-                }
             }
         }
         if node.rate_hz.is_none() && !node.inputs.values().any(|i| i.trigger) {
             self.error(
                 self.key_at(&node_path(id, &[])),
-                format!("node `{id}` never steps: it has no `rate_hz` and no input that triggers it"),
+                format!(
+                    "node `{id}` never steps: it has no `rate_hz` and no input that triggers it"
+                ),
                 "add `rate_hz`, or connect an input with `trigger: true` (the default)",
             );
         }
@@ -285,14 +309,19 @@ impl<'g> Checker<'g> {
                 self.error(
                     self.key_at(&node_path(id, &[])),
                     format!("node `{id}` has neither `operator` nor `exe`"),
-                    format!("add `operator:` with one of {}, or `exe:` with an operator executable", backticked(&kinds)),
+                    format!(
+                        "add `operator:` with one of {}, or `exe:` with an operator executable",
+                        backticked(&kinds)
+                    ),
                 );
                 return None;
             }
             (Some(kind), None) => match catalog.describe(kind, &node.config) {
                 Some(answer) => (answer, None),
                 None => {
-                    let guess = closest(kind, kinds.iter().copied()).map(|c| format!("did you mean `{c}`? ")).unwrap_or_default();
+                    let guess = closest(kind, kinds.iter().copied())
+                        .map(|c| format!("did you mean `{c}`? "))
+                        .unwrap_or_default();
                     self.error(
                         self.at(&node_path(id, &["operator"])),
                         format!("unknown operator kind `{kind}`"),
@@ -322,7 +351,11 @@ impl<'g> Checker<'g> {
         match answer {
             (Ok(description), exe) => Some((description, exe)),
             (Err(e), _) => {
-                let what = node.operator.as_deref().or(node.exe.as_deref()).unwrap_or_default();
+                let what = node
+                    .operator
+                    .as_deref()
+                    .or(node.exe.as_deref())
+                    .unwrap_or_default();
                 self.config_error(id, what, &e);
                 None
             }
@@ -335,7 +368,11 @@ impl<'g> Checker<'g> {
         // An unknown field is best shown at its key, whether the path ends at the key or at the
         // map that holds it.
         let mut at = self.at(&path);
-        if let Some(field) = e.message.strip_prefix("unknown field `").and_then(|r| r.split('`').next()) {
+        if let Some(field) = e
+            .message
+            .strip_prefix("unknown field `")
+            .and_then(|r| r.split('`').next())
+        {
             if path.last() == Some(&PathSegment::Key(field.to_owned())) {
                 at = self.key_at(&path);
             } else {
@@ -350,9 +387,17 @@ impl<'g> Checker<'g> {
             Some((m, exp)) => (m.to_owned(), Some(format!("expected {exp}"))),
             None => (e.message.clone(), None),
         };
-        let field = if e.path.is_empty() { String::new() } else { format!(" at `config.{}`", path_text(&e.path)) };
-        let d = self.graph.diagnostic(at, format!("invalid config for `{what}`{field}: {message}"));
-        let help = help.unwrap_or_else(|| format!("see the config schema of `{what}` in schemas/graph.schema.json"));
+        let field = if e.path.is_empty() {
+            String::new()
+        } else {
+            format!(" at `config.{}`", path_text(&e.path))
+        };
+        let d = self
+            .graph
+            .diagnostic(at, format!("invalid config for `{what}`{field}: {message}"));
+        let help = help.unwrap_or_else(|| {
+            format!("see the config schema of `{what}` in schemas/graph.schema.json")
+        });
         self.diags.push(d.with_help(help));
     }
 
@@ -367,8 +412,11 @@ impl<'g> Checker<'g> {
                     Some(d) => match d.input(name) {
                         Some(p) => Some(p),
                         None => {
-                            let names: Vec<&str> = d.inputs.iter().map(|p| p.name.as_str()).collect();
-                            let guess = closest(name, names.iter().copied()).map(|c| format!("did you mean `{c}`? ")).unwrap_or_default();
+                            let names: Vec<&str> =
+                                d.inputs.iter().map(|p| p.name.as_str()).collect();
+                            let guess = closest(name, names.iter().copied())
+                                .map(|c| format!("did you mean `{c}`? "))
+                                .unwrap_or_default();
                             let declared = if names.is_empty() {
                                 format!("`{}` declares no inputs", kind_of(node))
                             } else {
@@ -384,10 +432,20 @@ impl<'g> Checker<'g> {
                     },
                     None => None,
                 };
-                self.edge(id, name, input, port.map(|p| p.type_name.as_str()), described);
+                self.edge(
+                    id,
+                    name,
+                    input,
+                    port.map(|p| p.type_name.as_str()),
+                    described,
+                );
             }
             if let Some(d) = mine {
-                for p in d.inputs.iter().filter(|p| p.required && !node.inputs.contains_key(&p.name)) {
+                for p in d
+                    .inputs
+                    .iter()
+                    .filter(|p| p.required && !node.inputs.contains_key(&p.name))
+                {
                     let candidates: Vec<String> = described
                         .iter()
                         .flat_map(|(n, d)| d.outputs.iter().map(move |o| (n, o)))
@@ -402,8 +460,14 @@ impl<'g> Checker<'g> {
                     };
                     self.error(
                         self.at(&node_path(id, &["inputs"])),
-                        format!("required input `{}` of node `{id}` is not connected", p.name),
-                        format!("add `{}: {example}` under `inputs:`; it takes `{}`{from}", p.name, p.type_name),
+                        format!(
+                            "required input `{}` of node `{id}` is not connected",
+                            p.name
+                        ),
+                        format!(
+                            "add `{}: {example}` under `inputs:`; it takes `{}`{from}",
+                            p.name, p.type_name
+                        ),
                     );
                 }
             }
@@ -423,14 +487,19 @@ impl<'g> Checker<'g> {
         let Some((src, out)) = input.source() else {
             self.error(
                 from_at,
-                format!("input `{name}` of `{id}`: `{}` is not of the form `node/output`", input.from),
+                format!(
+                    "input `{name}` of `{id}`: `{}` is not of the form `node/output`",
+                    input.from
+                ),
                 "write the producing node's id and output, e.g. `camera/rgbd`",
             );
             return;
         };
         let Some(producer) = spec.nodes.get(src) else {
             let ids: Vec<&str> = spec.nodes.keys().map(String::as_str).collect();
-            let guess = closest(src, ids.iter().copied()).map(|c| format!("did you mean `{c}`? ")).unwrap_or_default();
+            let guess = closest(src, ids.iter().copied())
+                .map(|c| format!("did you mean `{c}`? "))
+                .unwrap_or_default();
             self.error(
                 from_at,
                 format!("input `{name}` of `{id}` comes from unknown node `{src}`"),
@@ -442,13 +511,19 @@ impl<'g> Checker<'g> {
             match d.output(out) {
                 None => {
                     let names: Vec<&str> = d.outputs.iter().map(|p| p.name.as_str()).collect();
-                    let guess = closest(out, names.iter().copied()).map(|c| format!("did you mean `{c}`? ")).unwrap_or_default();
+                    let guess = closest(out, names.iter().copied())
+                        .map(|c| format!("did you mean `{c}`? "))
+                        .unwrap_or_default();
                     let declared = if names.is_empty() {
                         format!("`{src}` has no outputs")
                     } else {
                         format!("outputs of `{src}`: {}", backticked(&names))
                     };
-                    self.error(from_at, format!("node `{src}` has no output `{out}`"), format!("{guess}{declared}"));
+                    self.error(
+                        from_at,
+                        format!("node `{src}` has no output `{out}`"),
+                        format!("{guess}{declared}"),
+                    );
                 }
                 Some(o) => {
                     if let Some(wants) = wants.filter(|w| *w != o.type_name) {
@@ -466,7 +541,12 @@ impl<'g> Checker<'g> {
         }
         if let (Some(deadline), Some(rate)) = (input.deadline_ms, producer.rate_hz) {
             let period = 1000.0 / rate;
-            if deadline.is_finite() && deadline > 0.0 && rate.is_finite() && rate > 0.0 && deadline < period {
+            if deadline.is_finite()
+                && deadline > 0.0
+                && rate.is_finite()
+                && rate > 0.0
+                && deadline < period
+            {
                 self.error(
                     self.at(&node_path(id, &["inputs", name, "deadline_ms"])),
                     format!(
@@ -494,17 +574,28 @@ impl<'g> Checker<'g> {
                 continue;
             }
             for (name, input) in &node.inputs {
-                if let Some(u) = input.trigger.then(|| input.source()).flatten().and_then(|(src, _)| index(src)) {
+                if let Some(u) = input
+                    .trigger
+                    .then(|| input.source())
+                    .flatten()
+                    .and_then(|(src, _)| index(src))
+                {
                     succ[u].push((v, name.as_str()));
                 }
             }
         }
         for component in strongly_connected(&succ) {
             let start = component[0];
-            let Some(cycle) = shortest_cycle(start, &component, &succ) else { continue };
+            let Some(cycle) = shortest_cycle(start, &component, &succ) else {
+                continue;
+            };
             // cycle = [start, ..., last]; the closing edge is last -> start.
             let last = *cycle.last().unwrap_or(&start);
-            let closing = succ[last].iter().find(|(v, _)| *v == start).map(|(_, i)| *i).unwrap_or_default();
+            let closing = succ[last]
+                .iter()
+                .find(|(v, _)| *v == start)
+                .map(|(_, i)| *i)
+                .unwrap_or_default();
             let mut names: Vec<&str> = cycle.iter().map(|&i| ids[i]).collect();
             names.push(ids[start]);
             self.error(
@@ -517,7 +608,10 @@ impl<'g> Checker<'g> {
 }
 
 fn kind_of(node: &NodeSpec) -> &str {
-    node.operator.as_deref().or(node.exe.as_deref()).unwrap_or("?")
+    node.operator
+        .as_deref()
+        .or(node.exe.as_deref())
+        .unwrap_or("?")
 }
 
 /// Strongly connected components that contain a cycle (more than one node, or a self-loop),
@@ -581,14 +675,22 @@ fn strongly_connected(succ: &[Vec<(usize, &str)>]) -> Vec<Vec<usize>> {
 }
 
 /// The shortest cycle through `start` inside `component`, as the nodes from `start` on.
-fn shortest_cycle(start: usize, component: &[usize], succ: &[Vec<(usize, &str)>]) -> Option<Vec<usize>> {
+fn shortest_cycle(
+    start: usize,
+    component: &[usize],
+    succ: &[Vec<(usize, &str)>],
+) -> Option<Vec<usize>> {
     let inside: BTreeSet<usize> = component.iter().copied().collect();
     let mut parent: BTreeMap<usize, usize> = BTreeMap::new();
     let mut queue = VecDeque::from([start]);
     let mut seen = BTreeSet::from([start]);
     while let Some(u) = queue.pop_front() {
         // Successors in id order keep the reported cycle deterministic.
-        let mut next: Vec<usize> = succ[u].iter().map(|(v, _)| *v).filter(|v| inside.contains(v)).collect();
+        let mut next: Vec<usize> = succ[u]
+            .iter()
+            .map(|(v, _)| *v)
+            .filter(|v| inside.contains(v))
+            .collect();
         next.sort_unstable();
         for v in next {
             if v == start {
@@ -619,15 +721,27 @@ fn resolve_exe(exe: &str, graph_file: &Path) -> Result<PathBuf, String> {
         vec![dir.join(exe)]
     } else {
         let mut c = Vec::new();
-        if let Some(dir) = std::env::current_exe().ok().as_deref().and_then(Path::parent) {
+        if let Some(dir) = std::env::current_exe()
+            .ok()
+            .as_deref()
+            .and_then(Path::parent)
+        {
             c.push(dir.join(exe));
         }
         if let Some(path) = std::env::var_os("PATH") {
-            c.extend(std::env::split_paths(&path).filter(|d| !d.as_os_str().is_empty()).map(|d| d.join(exe)));
+            c.extend(
+                std::env::split_paths(&path)
+                    .filter(|d| !d.as_os_str().is_empty())
+                    .map(|d| d.join(exe)),
+            );
         }
         c
     };
+    let mut seen = BTreeSet::new();
     for candidate in candidates {
+        if !seen.insert(candidate.clone()) {
+            continue;
+        }
         if is_executable(&candidate) {
             let absolute = std::fs::canonicalize(&candidate)
                 .or_else(|_| std::path::absolute(&candidate))
@@ -641,12 +755,18 @@ fn resolve_exe(exe: &str, graph_file: &Path) -> Result<PathBuf, String> {
     } else {
         "a bare name is looked up next to the dexflow executable, then on PATH"
     };
-    let shown = if tried.len() > 4 { format!("{} and {} more", tried[..4].join(", "), tried.len() - 4) } else { tried.join(", ") };
+    let shown = if tried.len() > 4 {
+        format!("{} and {} more", tried[..4].join(", "), tried.len() - 4)
+    } else {
+        tried.join(", ")
+    };
     Err(format!("{how}; tried {shown}"))
 }
 
 fn is_executable(p: &Path) -> bool {
-    let Ok(meta) = std::fs::metadata(p) else { return false };
+    let Ok(meta) = std::fs::metadata(p) else {
+        return false;
+    };
     #[cfg(unix)]
     {
         use std::os::unix::fs::PermissionsExt;
@@ -675,7 +795,13 @@ mod tests {
     #[test]
     fn tarjan_finds_cycles_and_self_loops() {
         // 0 -> 1 -> 2 -> 0, 3 -> 3, 4 -> 0
-        let succ = vec![vec![(1, "a")], vec![(2, "a")], vec![(0, "a")], vec![(3, "a")], vec![(0, "a")]];
+        let succ = vec![
+            vec![(1, "a")],
+            vec![(2, "a")],
+            vec![(0, "a")],
+            vec![(3, "a")],
+            vec![(0, "a")],
+        ];
         assert_eq!(strongly_connected(&succ), vec![vec![0, 1, 2], vec![3]]);
         assert_eq!(shortest_cycle(0, &[0, 1, 2], &succ), Some(vec![0, 1, 2]));
         assert_eq!(shortest_cycle(3, &[3], &succ), Some(vec![3]));

@@ -34,8 +34,18 @@ pub struct Diagnostic {
 
 impl Diagnostic {
     /// A diagnostic at `(line, col)` of `file`, without help.
-    pub fn new(file: impl AsRef<Path>, (line, col): (usize, usize), message: impl Into<String>) -> Self {
-        Self { file: file.as_ref().to_path_buf(), line, col, message: message.into(), help: None }
+    pub fn new(
+        file: impl AsRef<Path>,
+        (line, col): (usize, usize),
+        message: impl Into<String>,
+    ) -> Self {
+        Self {
+            file: file.as_ref().to_path_buf(),
+            line,
+            col,
+            message: message.into(),
+            help: None,
+        }
     }
 
     /// Adds the help line.
@@ -55,7 +65,14 @@ impl Diagnostic {
 
 impl fmt::Display for Diagnostic {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{}:{}:{}: error: {}", self.file.display(), self.line, self.col, self.message)?;
+        write!(
+            f,
+            "{}:{}:{}: error: {}",
+            self.file.display(),
+            self.line,
+            self.col,
+            self.message
+        )?;
         if let Some(help) = &self.help {
             write!(f, "\n  help: {help}")?;
         }
@@ -92,22 +109,35 @@ pub(crate) fn sort_diagnostics(diagnostics: &mut Vec<Diagnostic>) {
 
 /// `` `a`, `b`, `c` ``, or `none` for an empty list.
 pub(crate) fn backticked<S: AsRef<str>>(items: impl IntoIterator<Item = S>) -> String {
-    let list: Vec<String> = items.into_iter().map(|s| format!("`{}`", s.as_ref())).collect();
-    if list.is_empty() { "none".to_owned() } else { list.join(", ") }
+    let list: Vec<String> = items
+        .into_iter()
+        .map(|s| format!("`{}`", s.as_ref()))
+        .collect();
+    if list.is_empty() {
+        "none".to_owned()
+    } else {
+        list.join(", ")
+    }
 }
 
 /// The candidate closest to `word`, when it is close enough to be a likely typo: a candidate
 /// equal but for case, else one that `word` begins (`rate` for `rate_hz`), else the nearest by
 /// edit distance.
-pub(crate) fn closest<'a>(word: &str, candidates: impl IntoIterator<Item = &'a str>) -> Option<&'a str> {
+pub(crate) fn closest<'a>(
+    word: &str,
+    candidates: impl IntoIterator<Item = &'a str>,
+) -> Option<&'a str> {
     let candidates: Vec<&str> = candidates.into_iter().collect();
     if let Some(c) = candidates.iter().find(|c| c.eq_ignore_ascii_case(word)) {
         return Some(c);
     }
-    if word.chars().count() >= 3 {
-        if let Some(c) = candidates.iter().filter(|c| c.starts_with(word)).min_by_key(|c| (c.len(), **c)) {
-            return Some(c);
-        }
+    if word.chars().count() >= 3
+        && let Some(c) = candidates
+            .iter()
+            .filter(|c| c.starts_with(word))
+            .min_by_key(|c| (c.len(), **c))
+    {
+        return Some(c);
     }
     let limit = (word.chars().count() / 3).max(2);
     candidates
@@ -143,7 +173,10 @@ mod tests {
         assert_eq!(edit_distance("kitten", "sitting"), 3);
         assert_eq!(edit_distance("", "abc"), 3);
         assert_eq!(edit_distance("same", "same"), 0);
-        assert_eq!(closest("capture.sim_pos", ["capture.sim_pose", "sink.log"]), Some("capture.sim_pose"));
+        assert_eq!(
+            closest("capture.sim_pos", ["capture.sim_pose", "sink.log"]),
+            Some("capture.sim_pose")
+        );
         assert_eq!(closest("xyz", ["capture.sim_pose"]), None);
         assert_eq!(closest("rate", ["rt", "rate_hz"]), Some("rate_hz"));
         assert_eq!(closest("RT", ["rt", "rate_hz"]), Some("rt"));

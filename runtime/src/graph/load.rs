@@ -69,13 +69,23 @@ impl LoadedGraph {
 /// Files larger than [`MAX_FILE_BYTES`] and files that are not UTF-8 are refused with a
 /// diagnostic.
 pub fn load_file(path: &Path) -> Result<LoadedGraph, Vec<Diagnostic>> {
-    let at_start = |message: String, help: &str| vec![Diagnostic::new(path, (1, 1), message).with_help(help)];
-    let file = std::fs::File::open(path)
-        .map_err(|e| at_start(format!("cannot open the graph file: {e}"), "check the path and its permissions"))?;
+    let at_start =
+        |message: String, help: &str| vec![Diagnostic::new(path, (1, 1), message).with_help(help)];
+    let file = std::fs::File::open(path).map_err(|e| {
+        at_start(
+            format!("cannot open the graph file: {e}"),
+            "check the path and its permissions",
+        )
+    })?;
     let mut bytes = Vec::new();
     file.take(MAX_FILE_BYTES as u64 + 1)
         .read_to_end(&mut bytes)
-        .map_err(|e| at_start(format!("cannot read the graph file: {e}"), "check the path and its permissions"))?;
+        .map_err(|e| {
+            at_start(
+                format!("cannot read the graph file: {e}"),
+                "check the path and its permissions",
+            )
+        })?;
     if bytes.len() > MAX_FILE_BYTES {
         return Err(too_large(path));
     }
@@ -113,7 +123,11 @@ pub fn load_str(file: &Path, text: &str) -> Result<LoadedGraph, Vec<Diagnostic>>
         return Err(too_large(file));
     }
     let parsed = yaml::parse(text);
-    let mut diags: Vec<Diagnostic> = parsed.problems.into_iter().map(|p| problem_diagnostic(file, p)).collect();
+    let mut diags: Vec<Diagnostic> = parsed
+        .problems
+        .into_iter()
+        .map(|p| problem_diagnostic(file, p))
+        .collect();
     let Some(doc) = parsed.document else {
         sort_diagnostics(&mut diags);
         return Err(diags);
@@ -123,7 +137,14 @@ pub fn load_str(file: &Path, text: &str) -> Result<LoadedGraph, Vec<Diagnostic>>
     let mut diags = loader.diags;
     if diags.is_empty() {
         match deserialize::<GraphFile>(De::node(doc.root()), &[]) {
-            Ok(spec) => return Ok(LoadedGraph { file: file.to_path_buf(), text: text.to_owned(), spec, index: doc }),
+            Ok(spec) => {
+                return Ok(LoadedGraph {
+                    file: file.to_path_buf(),
+                    text: text.to_owned(),
+                    spec,
+                    index: doc,
+                });
+            }
             Err(e) => diags.push(e.into_diagnostic(file, &doc)),
         }
     }
@@ -137,14 +158,23 @@ fn problem_diagnostic(file: &Path, p: yaml::Problem) -> Diagnostic {
         let what = match dup.map.as_slice() {
             [PathSegment::Key(k)] if k == "nodes" => Some("node id"),
             [PathSegment::Key(k)] if k == "hosts" => Some("host"),
-            [PathSegment::Key(n), PathSegment::Key(_), PathSegment::Key(i)] if n == "nodes" && i == "inputs" => {
-                Some("input")
-            }
+            [
+                PathSegment::Key(n),
+                PathSegment::Key(_),
+                PathSegment::Key(i),
+            ] if n == "nodes" && i == "inputs" => Some("input"),
             _ => None,
         };
         if let Some(what) = what {
-            return Diagnostic::new(file, at, format!("duplicate {what} `{}` (first defined at {})", dup.key, dup.first))
-                .with_help(format!("each {what} may appear once: rename or remove one"));
+            return Diagnostic::new(
+                file,
+                at,
+                format!(
+                    "duplicate {what} `{}` (first defined at {})",
+                    dup.key, dup.first
+                ),
+            )
+            .with_help(format!("each {what} may appear once: rename or remove one"));
         }
     }
     Diagnostic::new(file, at, p.message).with_optional_help(p.help)
@@ -161,7 +191,12 @@ fn key(k: &str) -> PathSegment {
 
 impl Loader<'_> {
     /// Deserializes `T` from `de`, reporting a failure; `path` is where `de` sits in the file.
-    fn field<'a, T: Deserialize<'a>>(&mut self, doc: &Document, de: De<'a>, path: &[PathSegment]) -> Option<T> {
+    fn field<'a, T: Deserialize<'a>>(
+        &mut self,
+        doc: &Document,
+        de: De<'a>,
+        path: &[PathSegment],
+    ) -> Option<T> {
         match deserialize::<T>(de, path) {
             Ok(v) => Some(v),
             Err(e) => {
@@ -177,7 +212,12 @@ impl Loader<'_> {
             None => format!("expected one of {}", backticked(fields)),
         };
         self.diags.push(
-            Diagnostic::new(self.file, entry.key_pos.pair(), format!("unknown field `{}`", entry.key)).with_help(help),
+            Diagnostic::new(
+                self.file,
+                entry.key_pos.pair(),
+                format!("unknown field `{}`", entry.key),
+            )
+            .with_help(help),
         );
     }
 
@@ -201,7 +241,10 @@ impl Loader<'_> {
                     None => drop(self.field::<BTreeMap<String, HostSpec>>(doc, de, &path)),
                 },
                 "record" => {
-                    if self.field::<Option<serde_json::Value>>(doc, de, &path).is_some() {
+                    if self
+                        .field::<Option<serde_json::Value>>(doc, de, &path)
+                        .is_some()
+                    {
                         self.non_finite(&e.value);
                     }
                 }
@@ -219,10 +262,18 @@ impl Loader<'_> {
         }
         for required in ["graph", "nodes"] {
             if !entries.iter().any(|e| e.key == required) {
-                let example = if required == "graph" { "graph: my-graph" } else { "nodes: { camera: { operator: ... } }" };
+                let example = if required == "graph" {
+                    "graph: my-graph"
+                } else {
+                    "nodes: { camera: { operator: ... } }"
+                };
                 self.diags.push(
-                    Diagnostic::new(self.file, root.pos.pair(), format!("missing field `{required}`"))
-                        .with_help(format!("add `{example}` at the top level")),
+                    Diagnostic::new(
+                        self.file,
+                        root.pos.pair(),
+                        format!("missing field `{required}`"),
+                    )
+                    .with_help(format!("add `{example}` at the top level")),
                 );
             }
         }
@@ -250,7 +301,10 @@ impl Loader<'_> {
                 (k, _) => {
                     // Each field alone: every field of a node has a default, so a one-entry map
                     // fails only for this field's own reasons.
-                    let one = De { pos: node.value.pos, kind: Kind::Map(&entries[i..=i]) };
+                    let one = De {
+                        pos: node.value.pos,
+                        kind: Kind::Map(&entries[i..=i]),
+                    };
                     if self.field::<NodeSpec>(doc, one, &base).is_some() && k == "config" {
                         self.non_finite(&e.value);
                     }
@@ -317,7 +371,12 @@ struct DeError {
 
 impl DeError {
     fn new(kind: ErrorKind, message: String, help: Option<String>) -> Self {
-        Self { pos: None, kind, message, help }
+        Self {
+            pos: None,
+            kind,
+            message,
+            help,
+        }
     }
 
     fn at(mut self, pos: Pos) -> Self {
@@ -338,25 +397,45 @@ impl de::Error for DeError {
     fn custom<T: fmt::Display>(msg: T) -> Self {
         let msg = msg.to_string();
         match msg.split_once(", expected ") {
-            Some((m, exp)) => DeError::new(ErrorKind::Other, m.to_owned(), Some(format!("expected {exp}"))),
+            Some((m, exp)) => DeError::new(
+                ErrorKind::Other,
+                m.to_owned(),
+                Some(format!("expected {exp}")),
+            ),
             None => DeError::new(ErrorKind::Other, msg, None),
         }
     }
 
     fn invalid_type(unexp: de::Unexpected<'_>, exp: &dyn de::Expected) -> Self {
-        DeError::new(ErrorKind::InvalidType, unexpected(unexp), Some(format!("expected {}", expected(exp))))
+        DeError::new(
+            ErrorKind::InvalidType,
+            unexpected(unexp),
+            Some(format!("expected {}", expected(exp))),
+        )
     }
 
     fn invalid_value(unexp: de::Unexpected<'_>, exp: &dyn de::Expected) -> Self {
-        DeError::new(ErrorKind::InvalidValue, unexpected(unexp), Some(format!("expected {}", expected(exp))))
+        DeError::new(
+            ErrorKind::InvalidValue,
+            unexpected(unexp),
+            Some(format!("expected {}", expected(exp))),
+        )
     }
 
     fn invalid_length(len: usize, exp: &dyn de::Expected) -> Self {
-        DeError::new(ErrorKind::InvalidValue, format!("{len} elements"), Some(format!("expected {}", expected(exp))))
+        DeError::new(
+            ErrorKind::InvalidValue,
+            format!("{len} elements"),
+            Some(format!("expected {}", expected(exp))),
+        )
     }
 
     fn unknown_variant(variant: &str, options: &'static [&'static str]) -> Self {
-        DeError::new(ErrorKind::UnknownVariant, format!("`{variant}`"), Some(format!("expected one of {}", backticked(options))))
+        DeError::new(
+            ErrorKind::UnknownVariant,
+            format!("`{variant}`"),
+            Some(format!("expected one of {}", backticked(options))),
+        )
     }
 
     fn unknown_field(field: &str, options: &'static [&'static str]) -> Self {
@@ -368,18 +447,28 @@ impl de::Error for DeError {
                 .unwrap_or_default();
             format!("{suggestion}expected one of {}", backticked(options))
         };
-        DeError::new(ErrorKind::UnknownField, format!("unknown field `{field}`"), Some(help))
+        DeError::new(
+            ErrorKind::UnknownField,
+            format!("unknown field `{field}`"),
+            Some(help),
+        )
     }
 
     fn missing_field(field: &'static str) -> Self {
-        DeError::new(ErrorKind::MissingField, format!("missing field `{field}`"), Some(format!("add `{field}:`")))
+        DeError::new(
+            ErrorKind::MissingField,
+            format!("missing field `{field}`"),
+            Some(format!("add `{field}:`")),
+        )
     }
 }
 
 fn unexpected(u: de::Unexpected<'_>) -> String {
     match u {
         de::Unexpected::Unit => "null".to_owned(),
-        de::Unexpected::Float(f) if f.is_infinite() => format!("floating point `{}inf`", if f < 0.0 { "-." } else { "." }),
+        de::Unexpected::Float(f) if f.is_infinite() => {
+            format!("floating point `{}inf`", if f < 0.0 { "-." } else { "." })
+        }
         other => other.to_string(),
     }
 }
@@ -407,8 +496,12 @@ fn field_help(path: &[PathSegment]) -> Option<&'static str> {
         })
         .collect();
     match names.as_slice() {
-        ["nodes", _, "rt", "priority"] => Some("expected an integer from 1 to 99 (SCHED_FIFO priority)"),
-        ["nodes", _, "rate_hz"] => Some("expected a number of steps per second, above 0 and at most 10000"),
+        ["nodes", _, "rt", "priority"] => {
+            Some("expected an integer from 1 to 99 (SCHED_FIFO priority)")
+        }
+        ["nodes", _, "rate_hz"] => {
+            Some("expected a number of steps per second, above 0 and at most 10000")
+        }
         ["nodes", _, "deadline_ms"] | ["nodes", _, "inputs", _, "deadline_ms"] => {
             Some("expected a positive number of milliseconds")
         }
@@ -438,7 +531,9 @@ impl LoadError {
             ErrorKind::Other => format!("`{name}`: {}", e.message),
         };
         let help = match e.kind {
-            ErrorKind::InvalidType | ErrorKind::InvalidValue => field_help(&self.path).map(str::to_owned).or(e.help),
+            ErrorKind::InvalidType | ErrorKind::InvalidValue => {
+                field_help(&self.path).map(str::to_owned).or(e.help)
+            }
             _ => e.help,
         };
         Diagnostic::new(file, pos.pair(), message).with_optional_help(help)
@@ -467,13 +562,20 @@ fn deserialize<'a, T: Deserialize<'a>>(de: De<'a>, base: &[PathSegment]) -> Resu
         let mut path = base.to_vec();
         for seg in e.path().iter() {
             match seg {
-                serde_path_to_error::Segment::Seq { index } => path.push(PathSegment::Index(*index)),
-                serde_path_to_error::Segment::Map { key } => path.push(PathSegment::Key(key.clone())),
+                serde_path_to_error::Segment::Seq { index } => {
+                    path.push(PathSegment::Index(*index))
+                }
+                serde_path_to_error::Segment::Map { key } => {
+                    path.push(PathSegment::Key(key.clone()))
+                }
                 serde_path_to_error::Segment::Enum { .. } => {}
                 serde_path_to_error::Segment::Unknown => break,
             }
         }
-        LoadError { path, error: e.into_inner() }
+        LoadError {
+            path,
+            error: e.into_inner(),
+        }
     })
 }
 
@@ -497,7 +599,10 @@ impl<'a> De<'a> {
             Value::Seq(items) => Kind::Seq(items),
             Value::Map(entries) => Kind::Map(entries),
         };
-        De { pos: node.pos, kind }
+        De {
+            pos: node.pos,
+            kind,
+        }
     }
 
     fn is_null(&self) -> bool {
@@ -519,24 +624,34 @@ impl<'de> de::Deserializer<'de> for De<'de> {
                 Resolved::Float(f) => visitor.visit_f64(f),
                 Resolved::Str => visitor.visit_borrowed_str(&s.text),
             },
-            Kind::Seq(items) => visitor.visit_seq(SeqAccess { items: items.iter() }),
-            Kind::Map(entries) => visitor.visit_map(MapAccess { entries: entries.iter(), value: None }),
+            Kind::Seq(items) => visitor.visit_seq(SeqAccess {
+                items: items.iter(),
+            }),
+            Kind::Map(entries) => visitor.visit_map(MapAccess {
+                entries: entries.iter(),
+                value: None,
+            }),
         };
         result.map_err(|e| e.at(pos))
     }
 
     fn deserialize_option<V: Visitor<'de>>(self, visitor: V) -> Result<V::Value, DeError> {
         let pos = self.pos;
-        if self.is_null() { visitor.visit_none() } else { visitor.visit_some(self) }.map_err(|e| e.at(pos))
+        if self.is_null() {
+            visitor.visit_none()
+        } else {
+            visitor.visit_some(self)
+        }
+        .map_err(|e| e.at(pos))
     }
 
     // Plain scalars that resolve to numbers or booleans are accepted where a string is expected
     // (`graph: 2024`), as the text was written.
     fn deserialize_str<V: Visitor<'de>>(self, visitor: V) -> Result<V::Value, DeError> {
         match self.kind {
-            Kind::Scalar(s) if s.resolved != Resolved::Null => {
-                visitor.visit_borrowed_str(&s.text).map_err(|e: DeError| e.at(self.pos))
-            }
+            Kind::Scalar(s) if s.resolved != Resolved::Null => visitor
+                .visit_borrowed_str(&s.text)
+                .map_err(|e: DeError| e.at(self.pos)),
             _ => self.deserialize_any(visitor),
         }
     }
@@ -556,17 +671,38 @@ impl<'de> de::Deserializer<'de> for De<'de> {
             Kind::Scalar(s) if s.resolved != Resolved::Null => {
                 visitor.visit_enum(de::value::BorrowedStrDeserializer::<DeError>::new(&s.text))
             }
-            Kind::Map(entries) if entries.len() == 1 => visitor.visit_enum(de::value::MapAccessDeserializer::new(
-                MapAccess { entries: entries.iter(), value: None },
-            )),
+            Kind::Map(entries) if entries.len() == 1 => {
+                visitor.visit_enum(de::value::MapAccessDeserializer::new(MapAccess {
+                    entries: entries.iter(),
+                    value: None,
+                }))
+            }
             _ => self.deserialize_any(visitor),
         }
         .map_err(|e| e.at(pos))
     }
 
-    fn deserialize_newtype_struct<V: Visitor<'de>>(self, _name: &'static str, visitor: V) -> Result<V::Value, DeError> {
+    fn deserialize_newtype_struct<V: Visitor<'de>>(
+        self,
+        _name: &'static str,
+        visitor: V,
+    ) -> Result<V::Value, DeError> {
         let pos = self.pos;
         visitor.visit_newtype_struct(self).map_err(|e| e.at(pos))
+    }
+
+    // Serde's derived structs also accept sequences (fields in order); a graph file never means that.
+    fn deserialize_struct<V: Visitor<'de>>(
+        self,
+        _name: &'static str,
+        _fields: &'static [&'static str],
+        visitor: V,
+    ) -> Result<V::Value, DeError> {
+        match self.kind {
+            Kind::Seq(_) => Err(de::Error::invalid_type(de::Unexpected::Seq, &visitor))
+                .map_err(|e: DeError| e.at(self.pos)),
+            _ => self.deserialize_any(visitor),
+        }
     }
 
     fn deserialize_ignored_any<V: Visitor<'de>>(self, visitor: V) -> Result<V::Value, DeError> {
@@ -575,7 +711,7 @@ impl<'de> de::Deserializer<'de> for De<'de> {
 
     serde::forward_to_deserialize_any! {
         bool i8 i16 i32 i64 i128 u8 u16 u32 u64 u128 f32 f64 char bytes byte_buf unit unit_struct seq
-        tuple tuple_struct map struct identifier
+        tuple tuple_struct map identifier
     }
 }
 
@@ -586,9 +722,15 @@ struct SeqAccess<'a> {
 impl<'de> de::SeqAccess<'de> for SeqAccess<'de> {
     type Error = DeError;
 
-    fn next_element_seed<T: DeserializeSeed<'de>>(&mut self, seed: T) -> Result<Option<T::Value>, DeError> {
+    fn next_element_seed<T: DeserializeSeed<'de>>(
+        &mut self,
+        seed: T,
+    ) -> Result<Option<T::Value>, DeError> {
         match self.items.next() {
-            Some(n) => seed.deserialize(De::node(n)).map(Some).map_err(|e| e.at(n.pos)),
+            Some(n) => seed
+                .deserialize(De::node(n))
+                .map(Some)
+                .map_err(|e| e.at(n.pos)),
             None => Ok(None),
         }
     }
@@ -606,15 +748,25 @@ struct MapAccess<'a> {
 impl<'de> de::MapAccess<'de> for MapAccess<'de> {
     type Error = DeError;
 
-    fn next_key_seed<K: DeserializeSeed<'de>>(&mut self, seed: K) -> Result<Option<K::Value>, DeError> {
-        let Some(e) = self.entries.next() else { return Ok(None) };
+    fn next_key_seed<K: DeserializeSeed<'de>>(
+        &mut self,
+        seed: K,
+    ) -> Result<Option<K::Value>, DeError> {
+        let Some(e) = self.entries.next() else {
+            return Ok(None);
+        };
         self.value = Some(&e.value);
         let key = de::value::BorrowedStrDeserializer::<DeError>::new(&e.key);
-        seed.deserialize(key).map(Some).map_err(|err| err.at(e.key_pos))
+        seed.deserialize(key)
+            .map(Some)
+            .map_err(|err| err.at(e.key_pos))
     }
 
     fn next_value_seed<V: DeserializeSeed<'de>>(&mut self, seed: V) -> Result<V::Value, DeError> {
-        let node = self.value.take().ok_or_else(|| de::Error::custom("a map value was read before its key"))?;
+        let node = self
+            .value
+            .take()
+            .ok_or_else(|| de::Error::custom("a map value was read before its key"))?;
         seed.deserialize(De::node(node)).map_err(|e| e.at(node.pos))
     }
 
@@ -629,7 +781,10 @@ mod tests {
 
     #[test]
     fn struct_fields_lists_serde_names() {
-        assert_eq!(struct_fields::<GraphFile>(), ["graph", "description", "hosts", "record", "nodes"]);
+        assert_eq!(
+            struct_fields::<GraphFile>(),
+            ["graph", "description", "hosts", "record", "nodes"]
+        );
         assert!(struct_fields::<NodeSpec>().contains(&"rate_hz"));
     }
 

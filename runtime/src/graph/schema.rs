@@ -29,7 +29,8 @@ use crate::catalog::Catalog;
 /// assert_eq!(schema["required"], serde_json::json!(["graph", "nodes"]));
 /// ```
 pub fn graph_schema(catalog: &dyn Catalog) -> Value {
-    let mut root = serde_json::to_value(schemars::schema_for!(GraphFile)).unwrap_or_else(|_| json!({}));
+    let mut root =
+        serde_json::to_value(schemars::schema_for!(GraphFile)).unwrap_or_else(|_| json!({}));
     if !root.is_object() {
         root = json!({});
     }
@@ -58,7 +59,9 @@ pub fn graph_schema(catalog: &dyn Catalog) -> Value {
         }));
     }
     for kind in &kinds {
-        let Some(config) = catalog.config_schema(kind) else { continue };
+        let Some(config) = catalog.config_schema(kind) else {
+            continue;
+        };
         let name = format!("config.{kind}");
         let config = embed(config, &name, &mut defs);
         defs.insert(name.clone(), config);
@@ -67,10 +70,10 @@ pub fn graph_schema(catalog: &dyn Catalog) -> Value {
             "then": { "properties": { "config": { "$ref": format!("#/$defs/{}", pointer_escape(&name)) } } }
         }));
     }
-    if !clauses.is_empty() {
-        if let Some(Value::Object(node)) = defs.get_mut("NodeSpec") {
-            node.insert("allOf".to_owned(), Value::Array(clauses));
-        }
+    if !clauses.is_empty()
+        && let Some(Value::Object(node)) = defs.get_mut("NodeSpec")
+    {
+        node.insert("allOf".to_owned(), Value::Array(clauses));
     }
     if let Value::Object(m) = &mut root {
         m.insert("$defs".to_owned(), Value::Object(defs));
@@ -126,8 +129,10 @@ fn rewrite_refs(v: &mut Value, name: &str) {
                 for (k, child) in m.iter_mut() {
                     if k == "$ref" {
                         if let Value::String(r) = child {
-                            let rest =
-                                r.strip_prefix("#/$defs/").or_else(|| r.strip_prefix("#/definitions/")).map(str::to_owned);
+                            let rest = r
+                                .strip_prefix("#/$defs/")
+                                .or_else(|| r.strip_prefix("#/definitions/"))
+                                .map(str::to_owned);
                             match rest {
                                 Some(rest) => *r = format!("#/$defs/{prefix}.{rest}"),
                                 None if r == "#" => *r = format!("#/$defs/{prefix}"),
@@ -193,20 +198,45 @@ mod tests {
         assert_eq!(a, b);
         let s = graph_schema(&Two);
         for field in ["graph", "description", "hosts", "record", "nodes"] {
-            assert!(s["properties"][field].is_object() || s["properties"][field] == json!(true), "{field}");
+            assert!(
+                s["properties"][field].is_object() || s["properties"][field] == json!(true),
+                "{field}"
+            );
         }
         let node = &s["$defs"]["NodeSpec"];
-        for field in ["operator", "exe", "host", "rate_hz", "deadline_ms", "inputs", "rt", "restart", "config"] {
+        for field in [
+            "operator",
+            "exe",
+            "host",
+            "rate_hz",
+            "deadline_ms",
+            "inputs",
+            "rt",
+            "restart",
+            "config",
+        ] {
             assert!(!node["properties"][field].is_null(), "{field}");
         }
         let clauses = node["allOf"].as_array().unwrap();
         assert_eq!(clauses.len(), 3);
-        assert_eq!(clauses[1]["if"]["properties"]["operator"]["const"], "a.kind");
-        assert_eq!(clauses[2]["if"]["properties"]["operator"]["const"], "b.kind");
-        assert_eq!(clauses[1]["then"]["properties"]["config"]["$ref"], "#/$defs/config.a.kind");
+        assert_eq!(
+            clauses[1]["if"]["properties"]["operator"]["const"],
+            "a.kind"
+        );
+        assert_eq!(
+            clauses[2]["if"]["properties"]["operator"]["const"],
+            "b.kind"
+        );
+        assert_eq!(
+            clauses[1]["then"]["properties"]["config"]["$ref"],
+            "#/$defs/config.a.kind"
+        );
         let cfg = &s["$defs"]["config.a.kind"];
         assert!(cfg.get("$schema").is_none());
-        assert_eq!(cfg["properties"]["inner"]["$ref"], "#/$defs/config.a.kind.Inner");
+        assert_eq!(
+            cfg["properties"]["inner"]["$ref"],
+            "#/$defs/config.a.kind.Inner"
+        );
         assert_eq!(s["$defs"]["config.a.kind.Inner"]["type"], "integer");
         assert!(s["$defs"]["InputSpec"]["anyOf"].is_array());
         // Keys are sorted at every level.

@@ -135,11 +135,21 @@ impl<'de> Deserialize<'de> for InputSpec {
                 f.write_str("`node/output` or a map with `from`, `deadline_ms`, `trigger`, `queue`")
             }
             fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<InputSpec, E> {
-                Ok(InputSpec { from: v.to_owned(), deadline_ms: None, trigger: true, queue: None })
+                Ok(InputSpec {
+                    from: v.to_owned(),
+                    deadline_ms: None,
+                    trigger: true,
+                    queue: None,
+                })
             }
             fn visit_map<A: serde::de::MapAccess<'de>>(self, m: A) -> Result<InputSpec, A::Error> {
                 let f = Full::deserialize(serde::de::value::MapAccessDeserializer::new(m))?;
-                Ok(InputSpec { from: f.from, deadline_ms: f.deadline_ms, trigger: f.trigger, queue: f.queue })
+                Ok(InputSpec {
+                    from: f.from,
+                    deadline_ms: f.deadline_ms,
+                    trigger: f.trigger,
+                    queue: f.queue,
+                })
             }
         }
         d.deserialize_any(V)

@@ -50,7 +50,10 @@ impl Pos {
     }
 
     fn of(m: &saphyr_parser::Marker) -> Self {
-        Pos { line: m.line().max(1), col: m.col() + 1 }
+        Pos {
+            line: m.line().max(1),
+            col: m.col() + 1,
+        }
     }
 }
 
@@ -127,7 +130,7 @@ pub struct Problem {
     /// What would be accepted, when that is knowable.
     pub help: Option<String>,
     /// For a duplicate key: the path of the map holding it, the key, and its first position.
-    pub duplicate: Option<Duplicate>,
+    pub duplicate: Option<Box<Duplicate>>,
 }
 
 /// Details of a duplicate map key.
@@ -180,12 +183,11 @@ impl Document {
     pub fn key_position(&self, path: &[PathSegment]) -> Pos {
         if let Some((PathSegment::Key(key), parent)) = path.split_last() {
             let (node, used) = self.deepest(parent);
-            if used == parent.len() {
-                if let Value::Map(entries) = &node.value {
-                    if let Some(e) = entries.iter().find(|e| &e.key == key) {
-                        return e.key_pos;
-                    }
-                }
+            if used == parent.len()
+                && let Value::Map(entries) = &node.value
+                && let Some(e) = entries.iter().find(|e| &e.key == key)
+            {
+                return e.key_pos;
             }
         }
         self.position(path)
@@ -195,7 +197,9 @@ impl Document {
         let mut node = &self.root;
         for (i, seg) in path.iter().enumerate() {
             let next = match (&node.value, seg) {
-                (Value::Map(entries), PathSegment::Key(k)) => entries.iter().find(|e| &e.key == k).map(|e| &e.value),
+                (Value::Map(entries), PathSegment::Key(k)) => {
+                    entries.iter().find(|e| &e.key == k).map(|e| &e.value)
+                }
                 (Value::Seq(items), PathSegment::Index(i)) => items.get(*i),
                 _ => None,
             };
@@ -232,7 +236,9 @@ impl Node {
                 },
                 Resolved::Str => J::String(s.text.clone()),
             },
-            Value::Seq(items) => J::Array(items.iter().map(Node::to_json).collect::<Result<_, _>>()?),
+            Value::Seq(items) => {
+                J::Array(items.iter().map(Node::to_json).collect::<Result<_, _>>()?)
+            }
             Value::Map(entries) => J::Object(
                 entries
                     .iter()
@@ -248,7 +254,10 @@ impl Node {
         let mut todo = vec![self];
         while let Some(n) = todo.pop() {
             match &n.value {
-                Value::Scalar(Scalar { resolved: Resolved::Float(f), text }) if !f.is_finite() => {
+                Value::Scalar(Scalar {
+                    resolved: Resolved::Float(f),
+                    text,
+                }) if !f.is_finite() => {
                     out.push(non_finite(n.pos, text));
                 }
                 Value::Scalar(_) => {}
@@ -285,19 +294,23 @@ pub fn resolve_plain(text: &str) -> Resolved {
         "true" | "True" | "TRUE" => return Resolved::Bool(true),
         "false" | "False" | "FALSE" => return Resolved::Bool(false),
         ".nan" | ".NaN" | ".NAN" => return Resolved::Float(f64::NAN),
-        ".inf" | ".Inf" | ".INF" | "+.inf" | "+.Inf" | "+.INF" => return Resolved::Float(f64::INFINITY),
+        ".inf" | ".Inf" | ".INF" | "+.inf" | "+.Inf" | "+.INF" => {
+            return Resolved::Float(f64::INFINITY);
+        }
         "-.inf" | "-.Inf" | "-.INF" => return Resolved::Float(f64::NEG_INFINITY),
         _ => {}
     }
-    if let Some(hex) = text.strip_prefix("0x") {
-        if !hex.is_empty() && hex.bytes().all(|b| b.is_ascii_hexdigit()) {
-            return radix_int(hex, 16);
-        }
+    if let Some(hex) = text.strip_prefix("0x")
+        && !hex.is_empty()
+        && hex.bytes().all(|b| b.is_ascii_hexdigit())
+    {
+        return radix_int(hex, 16);
     }
-    if let Some(oct) = text.strip_prefix("0o") {
-        if !oct.is_empty() && oct.bytes().all(|b| (b'0'..=b'7').contains(&b)) {
-            return radix_int(oct, 8);
-        }
+    if let Some(oct) = text.strip_prefix("0o")
+        && !oct.is_empty()
+        && oct.bytes().all(|b| (b'0'..=b'7').contains(&b))
+    {
+        return radix_int(oct, 8);
     }
     let (negative, digits) = match text.as_bytes().first() {
         Some(b'-') => (true, &text[1..]),
@@ -316,10 +329,10 @@ pub fn resolve_plain(text: &str) -> Resolved {
             Err(_) => Resolved::Float(text.parse().unwrap_or(f64::INFINITY)),
         };
     }
-    if is_core_float(digits) {
-        if let Ok(f) = text.parse::<f64>() {
-            return Resolved::Float(f);
-        }
+    if is_core_float(digits)
+        && let Ok(f) = text.parse::<f64>()
+    {
+        return Resolved::Float(f);
     }
     Resolved::Str
 }
@@ -406,11 +419,16 @@ pub fn parse(text: &str) -> Parsed {
                     b.fail(
                         pos,
                         "a graph file holds one YAML document, this is a second one".to_owned(),
-                        Some("remove the `---` line and what follows, or move it to its own file".to_owned()),
+                        Some(
+                            "remove the `---` line and what follows, or move it to its own file"
+                                .to_owned(),
+                        ),
                     );
                 }
             }
-            Event::Scalar(value, style, anchor, tag) => b.scalar(pos, value, style, anchor, tag.as_deref()),
+            Event::Scalar(value, style, anchor, tag) => {
+                b.scalar(pos, value, style, anchor, tag.as_deref())
+            }
             Event::Alias(id) => b.alias(pos, id, span),
             Event::SequenceStart(anchor, tag) => b.open(pos, anchor, tag.as_deref(), false),
             Event::MappingStart(anchor, tag) => b.open(pos, anchor, tag.as_deref(), true),
@@ -432,7 +450,10 @@ fn explain_scan_error(info: &str) -> (String, Option<String>) {
         Some("flatten the structure: graph files need only a few levels")
     } else if info.contains("unknown anchor") {
         Some("define the anchor (`&name`) before using the alias (`*name`)")
-    } else if info.contains("did not find expected") || info.contains("unclosed") {
+    } else if info.contains("did not find expected")
+        || info.contains("unclosed")
+        || info.contains("end of stream")
+    {
         Some("check brackets, braces and quotes are closed")
     } else {
         None
@@ -465,7 +486,11 @@ struct Frame {
 
 enum FrameKind {
     Seq(Vec<Node>),
-    Map { entries: Vec<Entry>, key: KeyState, seen: HashMap<String, Pos> },
+    Map {
+        entries: Vec<Entry>,
+        key: KeyState,
+        seen: HashMap<String, Pos>,
+    },
 }
 
 enum KeyState {
@@ -482,7 +507,12 @@ impl Builder<'_> {
     }
 
     fn problem(&mut self, pos: Pos, message: String, help: Option<String>) {
-        self.problems.push(Problem { pos, message, help, duplicate: None });
+        self.problems.push(Problem {
+            pos,
+            message,
+            help,
+            duplicate: None,
+        });
     }
 
     fn count(&mut self, pos: Pos, n: usize) -> bool {
@@ -490,15 +520,27 @@ impl Builder<'_> {
         if self.values > MAX_VALUES {
             self.fail(
                 pos,
-                format!("the document holds more than {MAX_VALUES} values (counting expanded aliases)"),
-                Some("graph files are small: remove aliases that copy large values many times".to_owned()),
+                format!(
+                    "the document holds more than {MAX_VALUES} values (counting expanded aliases)"
+                ),
+                Some(
+                    "graph files are small: remove aliases that copy large values many times"
+                        .to_owned(),
+                ),
             );
             return false;
         }
         true
     }
 
-    fn scalar(&mut self, pos: Pos, value: Cow<'_, str>, style: ScalarStyle, anchor: usize, tag: Option<&Tag>) {
+    fn scalar(
+        &mut self,
+        pos: Pos,
+        value: Cow<'_, str>,
+        style: ScalarStyle,
+        anchor: usize,
+        tag: Option<&Tag>,
+    ) {
         if !self.count(pos, 1) {
             return;
         }
@@ -508,13 +550,28 @@ impl Builder<'_> {
             None => Resolved::Str,
             Some(tag) => self.resolve_tagged(pos, &text, style, tag),
         };
-        self.finish_node(Node { pos, value: Value::Scalar(Scalar { text, resolved }) }, 1, anchor);
+        self.finish_node(
+            Node {
+                pos,
+                value: Value::Scalar(Scalar { text, resolved }),
+            },
+            1,
+            anchor,
+        );
     }
 
     fn resolve_tagged(&mut self, pos: Pos, text: &str, style: ScalarStyle, tag: &Tag) -> Resolved {
-        let untagged = if style == ScalarStyle::Plain { resolve_plain(text) } else { Resolved::Str };
+        let untagged = if style == ScalarStyle::Plain {
+            resolve_plain(text)
+        } else {
+            Resolved::Str
+        };
         if !tag.is_yaml_core_schema() {
-            self.problem(pos, format!("unsupported tag `{}`", tag_name(tag)), Some(TAG_HELP.to_owned()));
+            self.problem(
+                pos,
+                format!("unsupported tag `{}`", tag_name(tag)),
+                Some(TAG_HELP.to_owned()),
+            );
             return untagged;
         }
         let as_plain = resolve_plain(text);
@@ -522,7 +579,10 @@ impl Builder<'_> {
             "str" => (true, Resolved::Str),
             "null" => (as_plain == Resolved::Null, Resolved::Null),
             "bool" => (matches!(as_plain, Resolved::Bool(_)), as_plain),
-            "int" => (matches!(as_plain, Resolved::Int(_) | Resolved::UInt(_)), as_plain),
+            "int" => (
+                matches!(as_plain, Resolved::Int(_) | Resolved::UInt(_)),
+                as_plain,
+            ),
             "float" => match as_plain {
                 Resolved::Float(_) => (true, as_plain),
                 Resolved::Int(i) => (true, Resolved::Float(i as f64)),
@@ -530,7 +590,11 @@ impl Builder<'_> {
                 _ => (false, as_plain),
             },
             _ => {
-                self.problem(pos, format!("unsupported tag `{}` on a scalar", tag_name(tag)), Some(TAG_HELP.to_owned()));
+                self.problem(
+                    pos,
+                    format!("unsupported tag `{}` on a scalar", tag_name(tag)),
+                    Some(TAG_HELP.to_owned()),
+                );
                 return untagged;
             }
         };
@@ -538,7 +602,10 @@ impl Builder<'_> {
             self.problem(
                 pos,
                 format!("`{text}` is not a valid `{}`", tag_name(tag)),
-                Some(format!("write a value of that type, or remove the tag (it would read as {})", describe(untagged))),
+                Some(format!(
+                    "write a value of that type, or remove the tag (it would read as {})",
+                    describe(untagged)
+                )),
             );
             return untagged;
         }
@@ -551,7 +618,10 @@ impl Builder<'_> {
             self.fail(
                 pos,
                 format!("alias `{name}` refers to a value that contains it"),
-                Some("an alias may only copy a value that is complete where the alias appears".to_owned()),
+                Some(
+                    "an alias may only copy a value that is complete where the alias appears"
+                        .to_owned(),
+                ),
             );
             return;
         };
@@ -578,24 +648,46 @@ impl Builder<'_> {
         if let Some(tag) = tag {
             let expected = if map { "map" } else { "seq" };
             if !(tag.is_yaml_core_schema() && tag.suffix == expected) {
-                self.problem(pos, format!("unsupported tag `{}`", tag_name(tag)), Some(TAG_HELP.to_owned()));
+                self.problem(
+                    pos,
+                    format!("unsupported tag `{}`", tag_name(tag)),
+                    Some(TAG_HELP.to_owned()),
+                );
             }
         }
         let kind = if map {
-            FrameKind::Map { entries: Vec::new(), key: KeyState::Want, seen: HashMap::new() }
+            FrameKind::Map {
+                entries: Vec::new(),
+                key: KeyState::Want,
+                seen: HashMap::new(),
+            }
         } else {
             FrameKind::Seq(Vec::new())
         };
-        self.stack.push(Frame { pos, anchor, size: 1, kind });
+        self.stack.push(Frame {
+            pos,
+            anchor,
+            size: 1,
+            kind,
+        });
     }
 
     fn close(&mut self) {
-        let Some(frame) = self.stack.pop() else { return };
+        let Some(frame) = self.stack.pop() else {
+            return;
+        };
         let value = match frame.kind {
             FrameKind::Seq(items) => Value::Seq(items),
             FrameKind::Map { entries, .. } => Value::Map(entries),
         };
-        self.finish_node(Node { pos: frame.pos, value }, frame.size, frame.anchor);
+        self.finish_node(
+            Node {
+                pos: frame.pos,
+                value,
+            },
+            frame.size,
+            frame.anchor,
+        );
     }
 
     fn finish_node(&mut self, node: Node, size: usize, anchor: usize) {
@@ -625,9 +717,19 @@ impl Builder<'_> {
                         let map = self.path_of(depth - 1);
                         self.problems.push(Problem {
                             pos: node.pos,
-                            message: format!("duplicate key `{}` (first defined at {first})", s.text),
-                            help: Some("each key may appear once in a map: remove or rename one".to_owned()),
-                            duplicate: Some(Duplicate { map, key: s.text, first }),
+                            message: format!(
+                                "duplicate key `{}` (first defined at {first})",
+                                s.text
+                            ),
+                            help: Some(
+                                "each key may appear once in a map: remove or rename one"
+                                    .to_owned(),
+                            ),
+                            duplicate: Some(Box::new(Duplicate {
+                                map,
+                                key: s.text,
+                                first,
+                            })),
                         });
                     }
                     None => {
@@ -646,7 +748,11 @@ impl Builder<'_> {
                 }
             },
             KeyState::Have(k, key_pos) => {
-                entries.push(Entry { key: k, key_pos, value: node });
+                entries.push(Entry {
+                    key: k,
+                    key_pos,
+                    value: node,
+                });
                 top.size += size;
             }
             KeyState::Skip => {}
@@ -659,31 +765,50 @@ impl Builder<'_> {
             .iter()
             .map(|f| match &f.kind {
                 FrameKind::Seq(items) => PathSegment::Index(items.len()),
-                FrameKind::Map { key: KeyState::Have(k, _), .. } => PathSegment::Key(k.clone()),
+                FrameKind::Map {
+                    key: KeyState::Have(k, _),
+                    ..
+                } => PathSegment::Key(k.clone()),
                 FrameKind::Map { .. } => PathSegment::Key(String::new()),
             })
             .collect()
     }
 
     fn text_of(&self, span: Span) -> String {
-        let s: String = self.text.chars().skip(span.start.index()).take(span.len().min(200)).collect();
+        let s: String = self
+            .text
+            .chars()
+            .skip(span.start.index())
+            .take(span.len().min(200))
+            .collect();
         if s.is_empty() { "*".to_owned() } else { s }
     }
 
     fn finish(mut self) -> Parsed {
         if self.fatal {
-            return Parsed { document: None, problems: self.problems };
+            return Parsed {
+                document: None,
+                problems: self.problems,
+            };
         }
         let document = match self.root.take() {
             None => {
                 self.problem(
                     Pos { line: 1, col: 1 },
                     "the file is empty".to_owned(),
-                    Some("a graph file is a map with at least `graph: <name>` and `nodes:`".to_owned()),
+                    Some(
+                        "a graph file is a map with at least `graph: <name>` and `nodes:`"
+                            .to_owned(),
+                    ),
                 );
                 None
             }
-            Some(root @ Node { value: Value::Map(_), .. }) => Some(Document { root }),
+            Some(
+                root @ Node {
+                    value: Value::Map(_),
+                    ..
+                },
+            ) => Some(Document { root }),
             Some(root) => {
                 let found = match &root.value {
                     Value::Seq(_) => "a sequence".to_owned(),
@@ -699,11 +824,15 @@ impl Builder<'_> {
                 None
             }
         };
-        Parsed { document, problems: self.problems }
+        Parsed {
+            document,
+            problems: self.problems,
+        }
     }
 }
 
-const TAG_HELP: &str = "graph files use untagged values (or `!!str`, `!!int`, `!!float`, `!!bool`, `!!null`)";
+const TAG_HELP: &str =
+    "graph files use untagged values (or `!!str`, `!!int`, `!!float`, `!!bool`, `!!null`)";
 
 fn tag_name(tag: &Tag) -> String {
     if tag.is_yaml_core_schema() {
@@ -768,7 +897,10 @@ mod tests {
             assert_eq!(resolve_plain(text), want, "{text}");
         }
         assert!(matches!(resolve_plain(".nan"), Resolved::Float(f) if f.is_nan()));
-        assert_eq!(resolve_plain("18446744073709551616"), Resolved::Float(18446744073709551616.0));
+        assert_eq!(
+            resolve_plain("18446744073709551616"),
+            Resolved::Float(18446744073709551616.0)
+        );
     }
 
     #[test]
@@ -777,18 +909,35 @@ mod tests {
         assert_eq!(p.problems.len(), 1, "{:?}", p.problems);
         assert_eq!(p.problems[0].pos, Pos { line: 5, col: 4 });
         let j = p.document.unwrap().root().to_json().unwrap();
-        assert_eq!(j, serde_json::json!({"a": "1", "b": "true", "c": "12", "d": 3.0, "e": "x"}));
+        assert_eq!(
+            j,
+            serde_json::json!({"a": "1", "b": "true", "c": "12", "d": 3.0, "e": "x"})
+        );
     }
 
     #[test]
     fn positions_of_keys_values_and_missing_fields() {
-        let doc = parse("graph: g\nnodes:\n  cam:\n    rate_hz: 60\n    list: [1, {x: 2}]\n").document.unwrap();
+        let doc = parse("graph: g\nnodes:\n  cam:\n    rate_hz: 60\n    list: [1, {x: 2}]\n")
+            .document
+            .unwrap();
         assert_eq!(doc.position(&[key("graph")]), Pos { line: 1, col: 8 });
         assert_eq!(doc.key_position(&[key("graph")]), Pos { line: 1, col: 1 });
-        assert_eq!(doc.position(&[key("nodes"), key("cam"), key("rate_hz")]), Pos { line: 4, col: 14 });
+        assert_eq!(
+            doc.position(&[key("nodes"), key("cam"), key("rate_hz")]),
+            Pos { line: 4, col: 14 }
+        );
         // Missing field: its map.
-        assert_eq!(doc.position(&[key("nodes"), key("cam"), key("nope")]), Pos { line: 4, col: 5 });
-        let x = [key("nodes"), key("cam"), key("list"), PathSegment::Index(1), key("x")];
+        assert_eq!(
+            doc.position(&[key("nodes"), key("cam"), key("nope")]),
+            Pos { line: 4, col: 5 }
+        );
+        let x = [
+            key("nodes"),
+            key("cam"),
+            key("list"),
+            PathSegment::Index(1),
+            key("x"),
+        ];
         assert_eq!(doc.position(&x), Pos { line: 5, col: 19 });
         assert_eq!(doc.key_position(&x), Pos { line: 5, col: 16 });
         let past = [key("nodes"), key("cam"), key("list"), PathSegment::Index(7)];
@@ -798,7 +947,11 @@ mod tests {
     #[test]
     fn duplicate_keys_report_both_positions() {
         let p = parse("a: 1\nb:\n  x: 1\n  x: 2\na: 3\n");
-        let dups: Vec<_> = p.problems.iter().map(|p| p.duplicate.clone().unwrap()).collect();
+        let dups: Vec<_> = p
+            .problems
+            .iter()
+            .map(|p| *p.duplicate.clone().unwrap())
+            .collect();
         assert_eq!(dups.len(), 2);
         assert_eq!(dups[0].map, vec![key("b")]);
         assert_eq!(dups[0].first, Pos { line: 3, col: 3 });
@@ -806,7 +959,10 @@ mod tests {
         assert_eq!(dups[1].map, Vec::<PathSegment>::new());
         assert_eq!(p.problems[1].pos, Pos { line: 5, col: 1 });
         // The first entry is kept.
-        assert_eq!(p.document.unwrap().root().to_json().unwrap(), serde_json::json!({"a": 1, "b": {"x": 1}}));
+        assert_eq!(
+            p.document.unwrap().root().to_json().unwrap(),
+            serde_json::json!({"a": 1, "b": {"x": 1}})
+        );
     }
 
     #[test]
@@ -814,7 +970,10 @@ mod tests {
         let p = parse("a: &x {k: [1, 2]}\nb: *x\n");
         assert!(p.problems.is_empty());
         let doc = p.document.unwrap();
-        assert_eq!(doc.root().to_json().unwrap()["b"], serde_json::json!({"k": [1, 2]}));
+        assert_eq!(
+            doc.root().to_json().unwrap()["b"],
+            serde_json::json!({"k": [1, 2]})
+        );
         assert_eq!(doc.position(&[key("b")]), Pos { line: 2, col: 4 });
 
         let mut bomb = String::from("a0: &a0 [x, x, x, x, x, x, x, x, x, x]\n");
@@ -824,7 +983,11 @@ mod tests {
         }
         let p = parse(&bomb);
         assert!(p.document.is_none());
-        assert!(p.problems[0].message.contains("more than"), "{:?}", p.problems);
+        assert!(
+            p.problems[0].message.contains("more than"),
+            "{:?}",
+            p.problems
+        );
 
         let p = parse("a: &a [*a]\n");
         assert!(p.document.is_none());
@@ -835,7 +998,11 @@ mod tests {
     fn structure_errors() {
         assert!(parse("").problems[0].message.contains("empty"));
         assert!(parse("- a\n").problems[0].message.contains("must be a map"));
-        assert!(parse("a: 1\n---\nb: 2\n").problems[0].message.contains("one YAML document"));
+        assert!(
+            parse("a: 1\n---\nb: 2\n").problems[0]
+                .message
+                .contains("one YAML document")
+        );
         let deep = "[".repeat(100_000);
         let p = parse(&deep);
         assert!(p.problems[0].message.contains("nested"), "{:?}", p.problems);
@@ -843,14 +1010,21 @@ mod tests {
         let p = parse(&deep);
         assert!(p.problems[0].message.contains("nested"), "{:?}", p.problems);
         let p = parse("a: [1, 2\n");
-        assert!(p.problems[0].message.starts_with("invalid YAML"), "{:?}", p.problems);
+        assert!(
+            p.problems[0].message.starts_with("invalid YAML"),
+            "{:?}",
+            p.problems
+        );
     }
 
     #[test]
     fn non_finite_floats_are_found() {
         let p = parse("a: [1, .inf]\nb: {c: .nan}\n").document.unwrap();
         let bad = p.root().non_finite_floats();
-        assert_eq!(bad.iter().map(|p| p.pos).collect::<Vec<_>>(), [Pos { line: 1, col: 8 }, Pos { line: 2, col: 8 }]);
+        assert_eq!(
+            bad.iter().map(|p| p.pos).collect::<Vec<_>>(),
+            [Pos { line: 1, col: 8 }, Pos { line: 2, col: 8 }]
+        );
         assert!(p.root().to_json().is_err());
     }
 }

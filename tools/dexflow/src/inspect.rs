@@ -22,7 +22,10 @@ fn one_graph(graph: Option<&str>) -> Result<String> {
     match running.as_slice() {
         [g] => Ok(g.clone()),
         [] => bail!("no graph is running (start one with `dexflow run GRAPH`)"),
-        many => bail!("several graphs are running ({}); choose one with --graph", many.join(", ")),
+        many => bail!(
+            "several graphs are running ({}); choose one with --graph",
+            many.join(", ")
+        ),
     }
 }
 
@@ -35,7 +38,10 @@ pub fn ps(graph: Option<&str>) -> Result<std::process::ExitCode> {
     if graphs.is_empty() {
         bail!("no graph is running");
     }
-    println!("{:<20} {:<16} {:<24} {:>8} {:<11} {:>8} {:>9}", "GRAPH", "NODE", "OPERATOR", "PID", "STATE", "RESTARTS", "LAST EXIT");
+    println!(
+        "{:<20} {:<16} {:<24} {:>8} {:<11} {:>8} {:>9}",
+        "GRAPH", "NODE", "OPERATOR", "PID", "STATE", "RESTARTS", "LAST EXIT"
+    );
     for g in graphs {
         let r = control::request(&g, command::LIST, "", TIMEOUT).map_err(anyhow::Error::msg)?;
         for n in &r.nodes[..r.count as usize] {
@@ -63,14 +69,28 @@ pub fn stop(graph: Option<&str>) -> Result<std::process::ExitCode> {
 }
 
 fn us(ns: u64) -> String {
-    if ns >= 10_000_000 { format!("{}ms", ns / 1_000_000) } else { format!("{:.1}us", ns as f64 / 1e3) }
+    if ns >= 10_000_000 {
+        format!("{}ms", ns / 1_000_000)
+    } else {
+        format!("{:.1}us", ns as f64 / 1e3)
+    }
 }
 
 /// Prints the per-node table of `top` for a set of statistics.
 pub fn print_stats<'a>(stats: impl Iterator<Item = (&'a str, &'a NodeStats)>) {
     println!(
         "{:<16} {:>8} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7} {:>7} {:>6} {:>4}",
-        "NODE", "PID", "STEPS", "STEP p50", "STEP p99", "STEP max", "JIT p99", "MISSES", "SKIPPED", "ERRS", "RT"
+        "NODE",
+        "PID",
+        "STEPS",
+        "STEP p50",
+        "STEP p99",
+        "STEP max",
+        "JIT p99",
+        "MISSES",
+        "SKIPPED",
+        "ERRS",
+        "RT"
     );
     let mut edges = Vec::new();
     for (name, s) in stats {
@@ -83,7 +103,11 @@ pub fn print_stats<'a>(stats: impl Iterator<Item = (&'a str, &'a NodeStats)>) {
             us(s.step_ns.p99),
             us(s.step_ns.max),
             us(s.jitter_ns.p99),
-            s.misses + s.inputs[..s.input_count as usize].iter().map(|i| i.misses).sum::<u64>(),
+            s.misses
+                + s.inputs[..s.input_count as usize]
+                    .iter()
+                    .map(|i| i.misses)
+                    .sum::<u64>(),
             s.skipped_ticks,
             s.step_errors + s.send_failures + s.receive_failures,
             match s.rt_applied {
@@ -98,7 +122,10 @@ pub fn print_stats<'a>(stats: impl Iterator<Item = (&'a str, &'a NodeStats)>) {
     }
     if !edges.is_empty() {
         println!();
-        println!("{:<28} {:>9} {:>10} {:>7} {:>9} {:>9} {:>9}", "INPUT", "RECEIVED", "SUPERSEDED", "MISSES", "LAT p50", "LAT p99", "LAT max");
+        println!(
+            "{:<28} {:>9} {:>10} {:>7} {:>9} {:>9} {:>9}",
+            "INPUT", "RECEIVED", "SUPERSEDED", "MISSES", "LAT p50", "LAT p99", "LAT max"
+        );
         for (name, i) in edges {
             println!(
                 "{:<28} {:>9} {:>10} {:>7} {:>9} {:>9} {:>9}",
@@ -128,12 +155,25 @@ pub fn top(graph: Option<&str>, once: bool) -> Result<std::process::ExitCode> {
     let g = one_graph(graph)?;
     let r = control::request(&g, command::LIST, "", TIMEOUT).map_err(anyhow::Error::msg)?;
     let config = iceoryx_config();
-    let node = NodeBuilder::new().config(&config).signal_handling_mode(SignalHandlingMode::Disabled).create::<ipc::Service>()?;
+    let node = NodeBuilder::new()
+        .config(&config)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()?;
     let mut subs = Vec::new();
     for n in &r.nodes[..r.count as usize] {
         let name = ServiceName::new(&stats_service(&g, n.name.as_str()))?;
-        let Ok(svc) = node.service_builder(&name).publish_subscribe::<NodeStats>().open() else { continue };
-        subs.push((n.name.as_str().to_owned(), svc.subscriber_builder().create()?, None::<NodeStats>));
+        let Ok(svc) = node
+            .service_builder(&name)
+            .publish_subscribe::<NodeStats>()
+            .open()
+        else {
+            continue;
+        };
+        subs.push((
+            n.name.as_str().to_owned(),
+            svc.subscriber_builder().create()?,
+            None::<NodeStats>,
+        ));
     }
     loop {
         let until = Instant::now() + Duration::from_millis(if once { 600 } else { 1000 });
@@ -148,8 +188,15 @@ pub fn top(graph: Option<&str>, once: bool) -> Result<std::process::ExitCode> {
         if !once {
             print!("\x1b[2J\x1b[H");
         }
-        println!("graph `{g}`  supervisor pid {}  ({} nodes)\n", r.supervisor_pid, subs.len());
-        print_stats(subs.iter().filter_map(|(n, _, s)| s.as_ref().map(|s| (n.as_str(), s))));
+        println!(
+            "graph `{g}`  supervisor pid {}  ({} nodes)\n",
+            r.supervisor_pid,
+            subs.len()
+        );
+        print_stats(
+            subs.iter()
+                .filter_map(|(n, _, s)| s.as_ref().map(|s| (n.as_str(), s))),
+        );
         if once {
             return Ok(std::process::ExitCode::SUCCESS);
         }
@@ -177,7 +224,10 @@ pub fn topics(graph: Option<&str>) -> Result<std::process::ExitCode> {
     })?;
     rows.sort();
     for name in rows {
-        let ty = ServiceName::new(&name).ok().and_then(|n| existing_type_name::<ipc::Service>(&n, &config)).unwrap_or_default();
+        let ty = ServiceName::new(&name)
+            .ok()
+            .and_then(|n| existing_type_name::<ipc::Service>(&n, &config))
+            .unwrap_or_default();
         println!("{name:<48} {ty}");
     }
     Ok(std::process::ExitCode::SUCCESS)
@@ -199,7 +249,10 @@ fn watch(service: &str, mut f: impl FnMut(&Header, &dyn Fn() -> String) -> bool)
     let Some(ty) = existing_type_name::<ipc::Service>(&name, &config) else {
         bail!("no stream `{service}` (see `dexflow topics`)");
     };
-    let node = NodeBuilder::new().config(&config).signal_handling_mode(SignalHandlingMode::Disabled).create::<ipc::Service>()?;
+    let node = NodeBuilder::new()
+        .config(&config)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()?;
     macro_rules! fixed {
         ($($t:ty),*) => {$(
             if ty == dexflow_schemas::message_type_name::<$t>() {
@@ -215,7 +268,14 @@ fn watch(service: &str, mut f: impl FnMut(&Header, &dyn Fn() -> String) -> bool)
         )*};
     }
     use dexflow_schemas::*;
-    fixed!(Pose, HandJoints, RobotState, RobotCommand, ActionChunk, NodeStats);
+    fixed!(
+        Pose,
+        HandJoints,
+        RobotState,
+        RobotCommand,
+        ActionChunk,
+        NodeStats
+    );
     slice!(RgbdFrame, PointCloud, dexflow_operators::diagnostics::Blob);
     bail!("stream `{service}` has type `{ty}`, which this dexflow cannot decode")
 }
@@ -225,7 +285,12 @@ fn watch_fixed<M: Message>(
     name: &ServiceName,
     f: &mut impl FnMut(&Header, &dyn Fn() -> String) -> bool,
 ) -> Result<()> {
-    let sub = node.service_builder(name).publish_subscribe::<M>().open()?.subscriber_builder().create()?;
+    let sub = node
+        .service_builder(name)
+        .publish_subscribe::<M>()
+        .open()?
+        .subscriber_builder()
+        .create()?;
     loop {
         while let Some(s) = sub.receive()? {
             let m = *s.payload();
@@ -261,7 +326,11 @@ fn watch_slice<M: SliceMessage>(
     }
 }
 
-pub fn echo(topic: &str, graph: Option<&str>, count: Option<u64>) -> Result<std::process::ExitCode> {
+pub fn echo(
+    topic: &str,
+    graph: Option<&str>,
+    count: Option<u64>,
+) -> Result<std::process::ExitCode> {
     let service = resolve_topic(topic, graph)?;
     let mut n = 0u64;
     watch(&service, |_, render| {
@@ -272,7 +341,11 @@ pub fn echo(topic: &str, graph: Option<&str>, count: Option<u64>) -> Result<std:
     Ok(std::process::ExitCode::SUCCESS)
 }
 
-pub fn hz(topic: &str, graph: Option<&str>, duration: Option<Duration>) -> Result<std::process::ExitCode> {
+pub fn hz(
+    topic: &str,
+    graph: Option<&str>,
+    duration: Option<Duration>,
+) -> Result<std::process::ExitCode> {
     let service = resolve_topic(topic, graph)?;
     let start = Instant::now();
     let mut window_start = Instant::now();
@@ -288,12 +361,19 @@ pub fn hz(topic: &str, graph: Option<&str>, duration: Option<Duration>) -> Resul
         if let Some(d) = duration {
             if start.elapsed() >= d {
                 let span = (last - first.unwrap_or(last)) as f64 * 1e-9;
-                let rate = if span > 0.0 { (n - 1) as f64 / span } else { 0.0 };
+                let rate = if span > 0.0 {
+                    (n - 1) as f64 / span
+                } else {
+                    0.0
+                };
                 println!("{service}: {rate:.2} Hz over {n} samples");
                 return false;
             }
         } else if window_start.elapsed() >= Duration::from_secs(1) {
-            println!("{service}: {:.2} Hz", window as f64 / window_start.elapsed().as_secs_f64());
+            println!(
+                "{service}: {:.2} Hz",
+                window as f64 / window_start.elapsed().as_secs_f64()
+            );
             window = 0;
             window_start = Instant::now();
         }

@@ -12,7 +12,11 @@ use dexflow_operators::Builtins;
 use dexflow_runtime::graph;
 
 #[derive(Parser)]
-#[command(name = "dexflow", version, about = "A zero-copy, real-time dataflow runtime for dexterous manipulation")]
+#[command(
+    name = "dexflow",
+    version,
+    about = "A zero-copy, real-time dataflow runtime for dexterous manipulation"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Cmd,
@@ -113,14 +117,24 @@ enum SchemaCmd {
 
 fn parse_duration(s: &str) -> Result<Duration, String> {
     let s = s.trim();
-    let (num, unit) = s.find(|c: char| c.is_ascii_alphabetic()).map(|i| s.split_at(i)).unwrap_or((s, "s"));
-    let v: f64 = num.trim().parse().map_err(|_| format!("`{s}` is not a duration (try 10s, 500ms, 2m)"))?;
+    let (num, unit) = s
+        .find(|c: char| c.is_ascii_alphabetic())
+        .map(|i| s.split_at(i))
+        .unwrap_or((s, "s"));
+    let v: f64 = num
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{s}` is not a duration (try 10s, 500ms, 2m)"))?;
     let secs = match unit {
         "ms" => v / 1e3,
         "s" => v,
         "m" | "min" => v * 60.0,
         "h" => v * 3600.0,
-        _ => return Err(format!("unknown unit `{unit}` in `{s}` (use ms, s, m or h)")),
+        _ => {
+            return Err(format!(
+                "unknown unit `{unit}` in `{s}` (use ms, s, m or h)"
+            ));
+        }
     };
     if !(secs.is_finite() && secs >= 0.0) {
         return Err(format!("`{s}` is not a duration"));
@@ -157,7 +171,12 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let mut errors = 0;
             for f in &files {
                 match load_checked(f) {
-                    Ok(g) => println!("{}: ok: graph `{}`, {} nodes", f.display(), g.spec.graph, g.nodes.len()),
+                    Ok(g) => println!(
+                        "{}: ok: graph `{}`, {} nodes",
+                        f.display(),
+                        g.spec.graph,
+                        g.nodes.len()
+                    ),
                     Err(n) => errors += n,
                 }
             }
@@ -167,7 +186,12 @@ fn run(cli: Cli) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Run { file, host, duration, summary } => {
+        Cmd::Run {
+            file,
+            host,
+            duration,
+            summary,
+        } => {
             let Ok(g) = load_checked(&file) else {
                 bail!("`{}` has errors; nothing was started", file.display());
             };
@@ -184,10 +208,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Node => {
-            let text = std::env::var(dexflow_runtime::launch::LAUNCH_ENV)
-                .context("`dexflow node` is started by `dexflow run`, which sets DEXFLOW_NODE_LAUNCH")?;
-            let launch: dexflow_runtime::launch::NodeLaunch =
-                serde_json::from_str(&text).context("DEXFLOW_NODE_LAUNCH is not a node launch description")?;
+            let text = std::env::var(dexflow_runtime::launch::LAUNCH_ENV).context(
+                "`dexflow node` is started by `dexflow run`, which sets DEXFLOW_NODE_LAUNCH",
+            )?;
+            let launch: dexflow_runtime::launch::NodeLaunch = serde_json::from_str(&text)
+                .context("DEXFLOW_NODE_LAUNCH is not a node launch description")?;
             let kind = launch.operator.clone();
             match dexflow_operators::run_node(launch) {
                 Some(code) => Ok(ExitCode::from(code.clamp(0, 255) as u8)),
@@ -198,19 +223,35 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Cmd::Top { graph, once } => inspect::top(graph.as_deref(), once),
         Cmd::Stop { graph } => inspect::stop(graph.as_deref()),
         Cmd::Topics { graph } => inspect::topics(graph.as_deref()),
-        Cmd::Echo { topic, graph, count } => inspect::echo(&topic, graph.as_deref(), count),
-        Cmd::Hz { topic, graph, duration } => inspect::hz(&topic, graph.as_deref(), duration),
-        Cmd::Schema { what: SchemaCmd::Graph { write } } => {
+        Cmd::Echo {
+            topic,
+            graph,
+            count,
+        } => inspect::echo(&topic, graph.as_deref(), count),
+        Cmd::Hz {
+            topic,
+            graph,
+            duration,
+        } => inspect::hz(&topic, graph.as_deref(), duration),
+        Cmd::Schema {
+            what: SchemaCmd::Graph { write },
+        } => {
             let schema = graph::schema::graph_schema(&Builtins);
             let text = serde_json::to_string_pretty(&schema)? + "\n";
             match write {
-                Some(p) => std::fs::write(&p, text).with_context(|| format!("cannot write {}", p.display()))?,
+                Some(p) => std::fs::write(&p, text)
+                    .with_context(|| format!("cannot write {}", p.display()))?,
                 None => print!("{text}"),
             }
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Schema { what: SchemaCmd::Layouts } => {
-            println!("{}", serde_json::to_string_pretty(&inspect::layouts_json())?);
+        Cmd::Schema {
+            what: SchemaCmd::Layouts,
+        } => {
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&inspect::layouts_json())?
+            );
             Ok(ExitCode::SUCCESS)
         }
     }

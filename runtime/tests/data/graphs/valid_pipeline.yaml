@@ -19,7 +19,7 @@ nodes:
     on_miss: hold
     inputs:
       value: { from: scale/y, deadline_ms: 20, queue: 4 }
-      extra: { from: counter/count, trigger: false }
+      extra: { from: counter/pose, trigger: false }
     rt: { priority: 10, cpu: 0, lock_memory: false }
     restart: { policy: always, max_restarts: 3 }
     ready_timeout_s: 2.5
