@@ -17,6 +17,9 @@ pub struct PortInfo {
     pub required: bool,
     /// For slice payloads: the largest number of elements one sample may hold.
     pub max_slice_len: Option<usize>,
+    /// Inputs only: the operator takes every sample (a queue), not only the latest.
+    #[serde(default)]
+    pub queued: bool,
 }
 
 /// The ports an operator declares for one configuration.

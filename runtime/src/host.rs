@@ -230,21 +230,13 @@ where
             }
             let port = match l {
                 Some(l) => {
-                    let mut edge = l.edge.clone();
-                    edge.buffer = l.queue.max(1).min(edge.buffer);
-                    let p = S::open_input(
-                        d.kind.as_ref(),
-                        &node,
-                        &EdgeParams {
-                            buffer: l.edge.buffer,
-                            ..edge
+                    let p = S::open_input(d.kind.as_ref(), &node, &l.edge, l.queue).map_err(
+                        |source| HostError::Port {
+                            node: name.clone(),
+                            port: d.name.clone(),
+                            source,
                         },
-                    )
-                    .map_err(|source| HostError::Port {
-                        node: name.clone(),
-                        port: d.name.clone(),
-                        source,
-                    })?;
+                    )?;
                     Some(RefCell::new(p))
                 }
                 None => None,

@@ -139,11 +139,18 @@ pub fn plan(g: &CheckedGraph) -> BTreeMap<String, NodeLaunch> {
             let Some(edge) = edges.get(&(src.to_owned(), out.to_owned())) else {
                 continue;
             };
+            // An operator that takes every sample needs room for what arrives between its steps.
+            let queued = checked.description.input(port).is_some_and(|p| p.queued);
+            let default_queue = if queued {
+                MAX_FIXED_QUEUE
+            } else {
+                DEFAULT_QUEUE
+            };
             inputs.insert(
                 port.clone(),
                 InputLaunch {
                     edge: edge.clone(),
-                    queue: input.queue.unwrap_or(DEFAULT_QUEUE).min(edge.buffer),
+                    queue: input.queue.unwrap_or(default_queue).min(edge.buffer),
                     deadline_ns: input.deadline_ms.map(ms_to_ns),
                     trigger: input.trigger,
                     from: input.from.clone(),

@@ -341,6 +341,7 @@ impl PortDecl {
                 type_name: p.kind.type_name(),
                 required: p.required,
                 max_slice_len: None,
+                queued: p.mode == InputMode::Queued,
             })
             .collect();
         let o = self
@@ -351,6 +352,7 @@ impl PortDecl {
                 type_name: p.kind.type_name(),
                 required: false,
                 max_slice_len: p.max_slice_len,
+                queued: false,
             })
             .collect();
         (i, o)

@@ -120,12 +120,14 @@ pub trait PortKind: Send + Sync {
         &self,
         node: &Node<ipc::Service>,
         p: &EdgeParams,
+        queue: usize,
     ) -> Result<Box<dyn InputPort>, PortError>;
     /// Opens an input on a local node.
     fn open_input_local(
         &self,
         node: &Node<local::Service>,
         p: &EdgeParams,
+        queue: usize,
     ) -> Result<Box<dyn InputPort>, PortError>;
     /// Opens an output on an ipc node.
     fn open_output_ipc(
@@ -148,6 +150,7 @@ pub trait Transport: Service + 'static {
         kind: &dyn PortKind,
         node: &Node<Self>,
         p: &EdgeParams,
+        queue: usize,
     ) -> Result<Box<dyn InputPort>, PortError>;
     /// Opens an output of `kind`.
     fn open_output(
@@ -162,8 +165,9 @@ impl Transport for ipc::Service {
         k: &dyn PortKind,
         n: &Node<Self>,
         p: &EdgeParams,
+        queue: usize,
     ) -> Result<Box<dyn InputPort>, PortError> {
-        k.open_input_ipc(n, p)
+        k.open_input_ipc(n, p, queue)
     }
     fn open_output(
         k: &dyn PortKind,
@@ -179,8 +183,9 @@ impl Transport for local::Service {
         k: &dyn PortKind,
         n: &Node<Self>,
         p: &EdgeParams,
+        queue: usize,
     ) -> Result<Box<dyn InputPort>, PortError> {
-        k.open_input_local(n, p)
+        k.open_input_local(n, p, queue)
     }
     fn open_output(
         k: &dyn PortKind,
@@ -311,6 +316,7 @@ struct TypedOutput<
 fn open_fixed_input<S: Service + 'static, M: Message>(
     node: &Node<S>,
     p: &EdgeParams,
+    queue: usize,
 ) -> Result<Box<dyn InputPort>, PortError> {
     let name = service_name(p)?;
     let service = node
@@ -325,7 +331,7 @@ fn open_fixed_input<S: Service + 'static, M: Message>(
         .map_err(|e| map_open_error(e, node, p, dexflow_schemas::message_type_name::<M>()))?;
     let subscriber = service
         .subscriber_builder()
-        .buffer_size(p.buffer)
+        .buffer_size(queue.clamp(1, p.buffer))
         .create()
         .map_err(|e| open_err(p, "subscriber", e))?;
     Ok(Box::new(TypedInput::<S, M, ()> {
@@ -337,6 +343,7 @@ fn open_fixed_input<S: Service + 'static, M: Message>(
 fn open_slice_input<S: Service + 'static, M: SliceMessage>(
     node: &Node<S>,
     p: &EdgeParams,
+    queue: usize,
 ) -> Result<Box<dyn InputPort>, PortError> {
     let name = service_name(p)?;
     let service = node
@@ -352,7 +359,7 @@ fn open_slice_input<S: Service + 'static, M: SliceMessage>(
         .map_err(|e| map_open_error(e, node, p, dexflow_schemas::slice_message_type_name::<M>()))?;
     let subscriber = service
         .subscriber_builder()
-        .buffer_size(p.buffer)
+        .buffer_size(queue.clamp(1, p.buffer))
         .create()
         .map_err(|e| open_err(p, "subscriber", e))?;
     Ok(Box::new(TypedInput::<S, [M::Element], M::Header> {
@@ -568,15 +575,17 @@ impl<M: Message> PortKind for FixedKind<M> {
         &self,
         n: &Node<ipc::Service>,
         p: &EdgeParams,
+        queue: usize,
     ) -> Result<Box<dyn InputPort>, PortError> {
-        open_fixed_input::<_, M>(n, p)
+        open_fixed_input::<_, M>(n, p, queue)
     }
     fn open_input_local(
         &self,
         n: &Node<local::Service>,
         p: &EdgeParams,
+        queue: usize,
     ) -> Result<Box<dyn InputPort>, PortError> {
-        open_fixed_input::<_, M>(n, p)
+        open_fixed_input::<_, M>(n, p, queue)
     }
     fn open_output_ipc(
         &self,
@@ -605,15 +614,17 @@ impl<M: SliceMessage> PortKind for SliceKind<M> {
         &self,
         n: &Node<ipc::Service>,
         p: &EdgeParams,
+        queue: usize,
     ) -> Result<Box<dyn InputPort>, PortError> {
-        open_slice_input::<_, M>(n, p)
+        open_slice_input::<_, M>(n, p, queue)
     }
     fn open_input_local(
         &self,
         n: &Node<local::Service>,
         p: &EdgeParams,
+        queue: usize,
     ) -> Result<Box<dyn InputPort>, PortError> {
-        open_slice_input::<_, M>(n, p)
+        open_slice_input::<_, M>(n, p, queue)
     }
     fn open_output_ipc(
         &self,

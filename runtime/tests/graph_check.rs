@@ -78,6 +78,7 @@ fn port(name: &str, type_name: &str, required: bool) -> PortInfo {
         type_name: type_name.into(),
         required,
         max_slice_len: None,
+        queued: false,
     }
 }
 
@@ -898,12 +899,22 @@ fn mutated_graphs_never_panic_and_always_explain() {
         ])
         .into_bytes(),
     ];
-    let mut rng = Rng(0x00de_cafb_ad00_0001);
+    // Longer runs: DEXFLOW_FUZZ_ROUNDS=100000 DEXFLOW_FUZZ_SEED=7 cargo test --test graph_check.
+    let rounds = std::env::var("DEXFLOW_FUZZ_ROUNDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2000);
+    let seed = std::env::var("DEXFLOW_FUZZ_SEED")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1);
+    let mut rng = Rng(0x00de_cafb_ad00_0000 ^ seed);
     let mut failures = 0usize;
     let mut cases = 0usize;
     let mut run = |bytes: &[u8]| {
         let text = String::from_utf8_lossy(bytes).into_owned();
-        let lines = text.split('\n').count();
+        // YAML breaks lines at `\r\n`, `\r` and `\n`.
+        let lines = text.replace("\r\n", "\n").split(['\n', '\r']).count();
         let result =
             std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| load_and_check(&text)));
         let Ok(result) = result else {
@@ -931,7 +942,7 @@ fn mutated_graphs_never_panic_and_always_explain() {
         for end in 0..=seed.len() {
             run(&seed[..end]);
         }
-        for _ in 0..2000 {
+        for _ in 0..rounds {
             let mutated = mutate(&mut rng, seed, &seeds);
             run(&mutated);
         }

@@ -238,7 +238,7 @@ fn errors_in_several_nodes_are_all_reported() {
         "{}",
         render(&all)
     );
-    assert_eq!(all[1].help.as_deref(), Some("expected a boolean"));
+    assert_eq!(all[1].help.as_deref(), Some("expected `true` or `false`"));
     assert_eq!(
         all[3].help.as_deref(),
         Some("expected `node/output` or a map with `from`, `deadline_ms`, `trigger`, `queue`")
@@ -470,4 +470,24 @@ fn temp_dir(name: &str) -> PathBuf {
         std::env::temp_dir().join(format!("dexflow-graph-load-{}-{name}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     dir
+}
+
+#[test]
+fn crlf_and_multibyte_text_count_lines_and_characters() {
+    let d = load_str(
+        Path::new("g.yaml"),
+        "graph: g\r\nnodes:\r\n  a: { rate: 1 }\r\n",
+    )
+    .unwrap_err();
+    assert_eq!(
+        (d[0].line, d[0].col, d[0].message.as_str()),
+        (3, 8, "unknown field `rate`")
+    );
+    // Columns count characters, not bytes.
+    let d = load_str(
+        Path::new("g.yaml"),
+        "graph: g\nnodes:\n  a: { host: \"é→\", rate: 1 }\n",
+    )
+    .unwrap_err();
+    assert_eq!((d[0].line, d[0].col), (3, 20), "{}", d[0]);
 }

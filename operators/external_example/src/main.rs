@@ -55,8 +55,8 @@ impl Operator for ScalePose {
         let (out, scale, origin) = (&self.output, self.scale, self.origin);
         ctx.for_each(&self.input, |p| {
             let mut q = *p;
-            for i in 0..3 {
-                q.position[i] = origin[i] + scale * (p.position[i] - origin[i]);
+            for ((q, p), o) in q.position.iter_mut().zip(p.position).zip(origin) {
+                *q = o + scale * (p - o);
             }
             if result.is_ok() {
                 result = ctx.send(out, &q);

@@ -62,7 +62,7 @@ impl Operator for Fault {
         if self.c.crash_at_step != 0 && self.steps == self.c.crash_at_step {
             std::process::abort();
         }
-        if self.c.slow_every != 0 && self.steps % self.c.slow_every == 0 {
+        if self.c.slow_every != 0 && self.steps.is_multiple_of(self.c.slow_every) {
             // Deliberately blocking: this operator exists to overrun its deadline.
             std::thread::sleep(std::time::Duration::from_secs_f64(self.c.slow_ms * 1e-3));
         }

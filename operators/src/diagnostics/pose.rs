@@ -221,10 +221,10 @@ impl Operator for PoseSink {
     fn step(&mut self, ctx: &mut Ctx<'_>) -> Result<Step, StepError> {
         let now = dexflow_runtime::clock::now_ns();
         ctx.for_each(&self.input, |p| {
-            if let Some(last) = self.last_seq {
-                if p.header.seq != last + 1 {
-                    self.gaps += 1;
-                }
+            if let Some(last) = self.last_seq
+                && p.header.seq != last + 1
+            {
+                self.gaps += 1;
             }
             self.last_seq = Some(p.header.seq);
             self.received += 1;

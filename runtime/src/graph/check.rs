@@ -55,7 +55,7 @@ pub fn check_file(path: &Path, catalog: &dyn Catalog) -> Result<CheckedGraph, Ve
 /// impl Catalog for Tick {
 ///     fn kinds(&self) -> Vec<&'static str> { vec!["tick"] }
 ///     fn describe(&self, kind: &str, _: &serde_json::Value) -> Option<Result<OperatorDescription, ConfigError>> {
-///         let out = PortInfo { name: "t".into(), type_name: "T".into(), required: false, max_slice_len: None };
+///         let out = PortInfo { name: "t".into(), type_name: "T".into(), required: false, max_slice_len: None, queued: false };
 ///         (kind == "tick").then(|| Ok(OperatorDescription { outputs: vec![out], ..Default::default() }))
 ///     }
 ///     fn config_schema(&self, _: &str) -> Option<serde_json::Value> { None }

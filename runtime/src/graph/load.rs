@@ -482,6 +482,7 @@ fn expected(exp: &dyn de::Expected) -> String {
         "u16" | "u32" | "u64" | "usize" => "a non-negative integer".to_owned(),
         "i8" | "i16" | "i32" | "i64" | "isize" => "an integer".to_owned(),
         "option" => "a value or null".to_owned(),
+        "a boolean" => "`true` or `false`".to_owned(),
         _ => e,
     }
 }
