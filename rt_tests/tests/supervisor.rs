@@ -311,3 +311,83 @@ fn every_graph_in_graphs_checks_and_runs() {
         assert_eq!(leftovers(&p), Vec::<String>::new(), "{}", g.display());
     }
 }
+
+#[test]
+fn a_type_mismatch_between_two_processes_is_caught_when_the_port_opens() {
+    use dexflow_runtime::launch::{InputLaunch, NodeLaunch};
+    use dexflow_runtime::port::EdgeParams;
+    let p = prefix("mismatch");
+    let g = graph_file("mismatch", &pipeline("mismatch", ""));
+    let run = Running::start(&p, g.to_str().unwrap(), &[]);
+    wait_for(LONG, "all nodes running", || {
+        ps(&p, "mismatch").filter(|r| r.len() == 3 && r.iter().all(|n| n.2 == "running"))
+    });
+    // A second process whose blob input is wired, by hand, to the running Pose stream.
+    let edge = EdgeParams {
+        service: "dexflow/mismatch/source/pose".into(),
+        buffer: 2,
+        max_subscribers: 2,
+        max_publishers: 2,
+        max_slice_len: 64,
+    };
+    let launch = NodeLaunch {
+        graph: "mismatch".into(),
+        node: "intruder".into(),
+        operator: "diag.blob_sink".into(),
+        exe: None,
+        config: serde_json::Value::Null,
+        inputs: [(
+            "blob".to_string(),
+            InputLaunch {
+                edge,
+                queue: 2,
+                deadline_ns: None,
+                trigger: true,
+                from: "source/pose".into(),
+            },
+        )]
+        .into_iter()
+        .collect(),
+        outputs: Default::default(),
+        rate_hz: None,
+        deadline_ns: None,
+        on_miss: Default::default(),
+        spin: false,
+        rt: Default::default(),
+        restart: Default::default(),
+        ready_timeout_s: 5.0,
+        host: "local".into(),
+    };
+    let child = std::process::Command::new(dexflow())
+        .arg("node")
+        .env("DEXFLOW_IOX_PREFIX", &p)
+        .env(
+            "DEXFLOW_NODE_LAUNCH",
+            serde_json::to_string(&launch).unwrap(),
+        )
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let out = wait_output(child, LONG);
+    let t = text(&out);
+    assert_eq!(out.status.code(), Some(2), "{t}");
+    assert!(
+        t.contains("message type mismatch on `dexflow/mismatch/source/pose`"),
+        "{t}"
+    );
+    assert!(
+        t.contains("dexflow.BlobHeader.v1[u8]") && t.contains("dexflow.Pose.v1"),
+        "both type names: {t}"
+    );
+    // The running graph is unaffected.
+    assert!(
+        ps(&p, "mismatch")
+            .unwrap()
+            .iter()
+            .all(|n| n.2 == "running" && n.3 == 0)
+    );
+    let out = run.interrupt(LONG);
+    assert!(out.status.success(), "{}", text(&out));
+    assert_eq!(leftovers(&p), Vec::<String>::new());
+}

@@ -249,6 +249,8 @@ where
                 stale: Cell::new(false),
                 received: Cell::new(0),
                 latency: RefCell::new(Histogram::new()),
+                last_seq: Cell::new(None),
+                dropped: Cell::new(0),
             });
             info.push(InputInfo {
                 name: d.name.clone(),
@@ -475,6 +477,7 @@ where
         for ((dst, info), slot) in s.inputs.iter_mut().zip(&self.info).zip(&self.inputs) {
             *dst = info.stats;
             dst.received = slot.received.get();
+            dst.dropped = slot.dropped.get();
             dst.latency = LatencyFigures::of(&slot.latency.borrow());
         }
         s

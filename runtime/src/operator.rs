@@ -373,12 +373,24 @@ pub(crate) struct InputSlot {
     pub received: Cell<u64>,
     /// Publish-to-receive latency of received samples.
     pub latency: RefCell<crate::histogram::Histogram>,
+    /// Sequence number of the last received sample.
+    pub last_seq: Cell<Option<u64>>,
+    /// Samples published but never received (sequence gaps: a full queue overflowed).
+    pub dropped: Cell<u64>,
 }
 
 impl InputSlot {
     /// Notes one received sample for the statistics.
     pub(crate) fn note_received(&self, header: &Header, now: u64) {
         self.received.set(self.received.get() + 1);
+        // A sequence number that does not grow means the publisher restarted: not a loss.
+        if let Some(last) = self.last_seq.get()
+            && header.seq > last + 1
+        {
+            self.dropped
+                .set(self.dropped.get() + (header.seq - last - 1));
+        }
+        self.last_seq.set(Some(header.seq));
         if let Ok(mut h) = self.latency.try_borrow_mut() {
             h.record(now.saturating_sub(header.publish_ns));
         }

@@ -106,6 +106,41 @@ impl Operator for Queued {
     }
 }
 
+#[derive(Debug, serde::Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+struct SlowConfig {
+    /// Step index (from 1) that sleeps.
+    slow_step: u64,
+    sleep_ms: u64,
+    /// Steps after which the operator is done.
+    steps: u64,
+}
+
+/// A periodic operator with one slow step, done after a fixed number of steps.
+struct Slow {
+    c: SlowConfig,
+    steps: u64,
+}
+impl Operator for Slow {
+    const KIND: &'static str = "t.slow";
+    type Config = SlowConfig;
+    type State = ();
+    fn new(c: SlowConfig, _: &mut PortDecl) -> Result<Self, InitError> {
+        Ok(Self { c, steps: 0 })
+    }
+    fn step(&mut self, _: &mut Ctx<'_>) -> Result<Step, StepError> {
+        self.steps += 1;
+        if self.steps == self.c.slow_step {
+            std::thread::sleep(std::time::Duration::from_millis(self.c.sleep_ms));
+        }
+        Ok(if self.steps >= self.c.steps {
+            Step::Done
+        } else {
+            Step::Continue
+        })
+    }
+}
+
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[type_name("dexflow.test.FrameHeader.v1")]
@@ -400,6 +435,34 @@ where
     assert_eq!(latest.operator().steps, 2);
 }
 
+fn an_overflowing_queue_counts_exactly_the_dropped_samples<S: Transport>(tag: &str)
+where
+    Listener<S>: SynchronousMultiplexing,
+{
+    let g = format!("drops-{tag}");
+    let cfg = config(&g);
+    let a = format!("dexflow/{g}/src/pose");
+    let mut src =
+        Host::<S, Source>::launch(launch(&g, "src", &[], &[("pose", &a, 0)]), &cfg).unwrap();
+    let mut l = launch(&g, "slow", &[("pose", &a, None)], &[]);
+    l.inputs.get_mut("pose").unwrap().queue = 2;
+    let mut slow = Host::<S, Queued>::launch(l, &cfg).unwrap();
+    src.step_at(10).unwrap();
+    slow.step_at(11).unwrap();
+    for k in 0..5 {
+        src.step_at(20 + k).unwrap();
+    }
+    slow.step_at(30).unwrap();
+    let seqs: Vec<u64> = slow.operator().seen.iter().map(|s| s.0).collect();
+    assert_eq!(seqs, vec![0, 4, 5], "a full queue keeps the newest samples");
+    let stats = slow.stats().inputs[0];
+    assert_eq!(
+        (stats.received, stats.dropped),
+        (3, 3),
+        "seq 1, 2, 3 were published and never received"
+    );
+}
+
 fn slices_are_written_in_place_and_arrive_whole<S: Transport>(tag: &str)
 where
     Listener<S>: SynchronousMultiplexing,
@@ -549,6 +612,40 @@ where
     assert!(e.to_string().contains("unknown field `hieght`"), "{e}");
 }
 
+fn periodic_overruns_are_misses_and_skipped_ticks_are_counted<S: Transport>(tag: &str)
+where
+    Listener<S>: SynchronousMultiplexing,
+{
+    let g = format!("periodic-{tag}");
+    let cfg = config(&g);
+    let mut l = launch(&g, "loop", &[], &[]);
+    l.rate_hz = Some(100.0);
+    l.deadline_ns = Some(5_000_000);
+    l.config = serde_json::json!({ "slow_step": 3, "sleep_ms": 35, "steps": 10 });
+    let mut host = Host::<S, Slow>::launch(l.clone(), &cfg).unwrap();
+    let stop = core::sync::atomic::AtomicBool::new(false);
+    assert_eq!(
+        host.run(&stop).unwrap(),
+        dexflow_runtime::host::RunEnd::Done
+    );
+    let s = host.stats();
+    assert_eq!(s.steps, 10);
+    assert_eq!(s.misses, 1, "the one 35 ms step overran its 5 ms deadline");
+    // 35 ms at 10 ms a period: at least the 3 ticks that fell inside the slow step are dropped,
+    // never made up by a burst.
+    assert!(s.skipped_ticks >= 3, "skipped {}", s.skipped_ticks);
+    assert_eq!(s.jitter_ns.count, 10);
+    // With `stop`, the overrun ends the node with an error naming it.
+    l.on_miss = MissPolicy::Stop;
+    l.node = "loop-stop".into();
+    let mut host = Host::<S, Slow>::launch(l, &cfg).unwrap();
+    let e = host.run(&stop).unwrap_err();
+    assert!(
+        matches!(e, HostError::MissStop { .. }) && e.to_string().contains("loop-stop"),
+        "{e}"
+    );
+}
+
 macro_rules! both_backends {
     ($($name:ident),* $(,)?) => {
         mod ipc_backend {
@@ -563,8 +660,10 @@ macro_rules! both_backends {
 both_backends!(
     data_flows_with_stamps,
     latest_supersedes_and_queued_keeps_all,
+    an_overflowing_queue_counts_exactly_the_dropped_samples,
     slices_are_written_in_place_and_arrive_whole,
     input_deadlines_and_miss_policies,
     type_mismatch_names_both_types,
     wiring_and_config_errors,
+    periodic_overruns_are_misses_and_skipped_ticks_are_counted,
 );

@@ -123,15 +123,16 @@ pub fn print_stats<'a>(stats: impl Iterator<Item = (&'a str, &'a NodeStats)>) {
     if !edges.is_empty() {
         println!();
         println!(
-            "{:<28} {:>9} {:>10} {:>7} {:>9} {:>9} {:>9}",
-            "INPUT", "RECEIVED", "SUPERSEDED", "MISSES", "LAT p50", "LAT p99", "LAT max"
+            "{:<28} {:>9} {:>10} {:>8} {:>7} {:>9} {:>9} {:>9}",
+            "INPUT", "RECEIVED", "SUPERSEDED", "DROPPED", "MISSES", "LAT p50", "LAT p99", "LAT max"
         );
         for (name, i) in edges {
             println!(
-                "{:<28} {:>9} {:>10} {:>7} {:>9} {:>9} {:>9}",
+                "{:<28} {:>9} {:>10} {:>8} {:>7} {:>9} {:>9} {:>9}",
                 name,
                 i.received,
                 i.superseded,
+                i.dropped,
                 i.misses,
                 us(i.latency.p50),
                 us(i.latency.p99),
