@@ -2,6 +2,9 @@
 #![deny(missing_docs)]
 
 pub mod diagnostics;
+pub mod sources;
+pub mod transforms;
+pub mod validate;
 
 use dexflow_runtime::catalog::{Catalog, ConfigError, OperatorDescription};
 use dexflow_runtime::launch::NodeLaunch;

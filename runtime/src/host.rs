@@ -23,7 +23,10 @@ use crate::operator::{
     Ctx, InitError, InputMode, InputSlot, Operator, OutputSlot, PortDecl, Step, StepError,
 };
 use crate::port::{EdgeParams, PortError, Transport, event_service};
-use crate::stats::{InputStats, LatencyFigures, MAX_REPORTED_INPUTS, NodeStats, node_state};
+use crate::stats::{
+    InputStats, LatencyFigures, MAX_REPORTED_INPUTS, MAX_REPORTED_REJECTS, NodeStats, RejectStats,
+    node_state,
+};
 
 /// How often statistics are published and housekeeping runs.
 pub const HOUSEKEEPING_NS: u64 = 200_000_000;
@@ -117,6 +120,9 @@ pub struct Host<S: Transport, O: Operator> {
     started_ns: u64,
     last_step_ns: u64,
     next_housekeeping_ns: u64,
+    /// Reject reasons declared by the operator, and their counters.
+    reject_names: Vec<String>,
+    rejects: Vec<Cell<u64>>,
     /// Node-deadline misses counted for an input-triggered node since its last step.
     idle_misses: u64,
     rt_applied: u32,
@@ -327,6 +333,8 @@ where
             started_ns: now,
             last_step_ns: now,
             next_housekeeping_ns: now,
+            reject_names: decl.rejects.clone(),
+            rejects: decl.rejects.iter().map(|_| Cell::new(0)).collect(),
             idle_misses: 0,
             rt_applied: 2,
         })
@@ -433,6 +441,7 @@ where
             inputs: &self.inputs,
             outputs: &self.outputs,
             origin_ns: Cell::new(u64::MAX),
+            rejects: &self.rejects,
         };
         let r = self.operator.step(&mut ctx);
         let took = now_ns().saturating_sub(t0);
@@ -480,7 +489,27 @@ where
             dst.dropped = slot.dropped.get();
             dst.latency = LatencyFigures::of(&slot.latency.borrow());
         }
+        s.reject_count = self.rejects.len().min(MAX_REPORTED_REJECTS) as u32;
+        for ((dst, name), count) in s
+            .rejects
+            .iter_mut()
+            .zip(&self.reject_names)
+            .zip(&self.rejects)
+        {
+            *dst = RejectStats {
+                reason: FrameName::new(name),
+                count: count.get(),
+            };
+        }
         s
+    }
+
+    /// The count of one reject reason (tests and reports).
+    pub fn rejected(&self, reason: &str) -> u64 {
+        self.reject_names
+            .iter()
+            .position(|r| r == reason)
+            .map_or(0, |i| self.rejects[i].get())
     }
 
     /// Publishes statistics and runs the operator's housekeeping when due.

@@ -165,11 +165,21 @@ pub(crate) struct DeclaredOutput {
     pub max_slice_len: Option<usize>,
 }
 
-/// The ports an operator declares in [`Operator::new`].
+/// The ports an operator declares in [`Operator::new`], and the reasons for which it rejects
+/// input at its boundary.
 #[derive(Default)]
 pub struct PortDecl {
     pub(crate) inputs: Vec<DeclaredInput>,
     pub(crate) outputs: Vec<DeclaredOutput>,
+    pub(crate) rejects: Vec<String>,
+}
+
+/// A reason for rejecting an input sample (NaN in a pose, a frame of the wrong size, ...),
+/// declared with [`PortDecl::reject_reason`] and counted with [`Ctx::reject`]; `dexflow top` shows
+/// the counts per node and reason.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RejectReason {
+    index: u16,
 }
 
 impl core::fmt::Debug for PortDecl {
@@ -331,6 +341,21 @@ impl PortDecl {
         }
     }
 
+    /// Declares a reason for rejecting input (a short snake_case name, e.g. `non_finite`).
+    /// Declaring the same name twice returns the same reason.
+    pub fn reject_reason(&mut self, name: &str) -> RejectReason {
+        let index = match self.rejects.iter().position(|r| r == name) {
+            Some(i) => i,
+            None => {
+                self.rejects.push(name.to_owned());
+                self.rejects.len() - 1
+            }
+        };
+        RejectReason {
+            index: index as u16,
+        }
+    }
+
     /// The declared ports as the checker sees them.
     pub fn infos(&self) -> (Vec<PortInfo>, Vec<PortInfo>) {
         let i = self
@@ -412,6 +437,8 @@ pub struct Ctx<'a> {
     pub(crate) outputs: &'a [OutputSlot],
     /// Oldest origin stamp among the inputs read in this step.
     pub(crate) origin_ns: Cell<u64>,
+    /// Counters of the declared reject reasons.
+    pub(crate) rejects: &'a [Cell<u64>],
 }
 
 impl core::fmt::Debug for Ctx<'_> {
@@ -544,6 +571,13 @@ impl<'a> Ctx<'a> {
         self.inputs
             .get(i.index as usize)
             .is_none_or(|s| s.stale.get() || s.last_rx_ns.get() == 0)
+    }
+
+    /// Counts one rejected input sample for `reason`.
+    pub fn reject(&self, reason: RejectReason) {
+        if let Some(c) = self.rejects.get(reason.index as usize) {
+            c.set(c.get() + 1);
+        }
     }
 
     /// Whether an optional input is connected in the graph.

@@ -71,6 +71,21 @@ pub struct InputStats {
 }
 unsafe impl Plain for InputStats {}
 
+/// Most reject reasons a node reports.
+pub const MAX_REPORTED_REJECTS: usize = 8;
+
+/// How many input samples an operator rejected for one reason.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("dexflow.RejectStats.v1")]
+pub struct RejectStats {
+    /// The reason.
+    pub reason: FrameName,
+    /// Samples rejected.
+    pub count: u64,
+}
+unsafe impl Plain for RejectStats {}
+
 /// Statistics of one node.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -108,6 +123,12 @@ pub struct NodeStats {
     pub rt_applied: u32,
     /// Per-input figures.
     pub inputs: [InputStats; MAX_REPORTED_INPUTS],
+    /// Reasons in use in `rejects`.
+    pub reject_count: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+    /// Input samples rejected at the operator boundary, per reason.
+    pub rejects: [RejectStats; MAX_REPORTED_REJECTS],
 }
 
 impl Stamped for NodeStats {

@@ -93,7 +93,13 @@ pub fn print_stats<'a>(stats: impl Iterator<Item = (&'a str, &'a NodeStats)>) {
         "RT"
     );
     let mut edges = Vec::new();
+    let mut rejects = Vec::new();
     for (name, s) in stats {
+        for r in &s.rejects[..s.reject_count as usize] {
+            if r.count > 0 {
+                rejects.push((name.to_owned(), r.reason.as_str().to_owned(), r.count));
+            }
+        }
         println!(
             "{:<16} {:>8} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7} {:>7} {:>6} {:>4}",
             name,
@@ -139,6 +145,18 @@ pub fn print_stats<'a>(stats: impl Iterator<Item = (&'a str, &'a NodeStats)>) {
                 us(i.latency.max)
             );
         }
+    }
+    print_rejects(&rejects);
+}
+
+fn print_rejects(rejects: &[(String, String, u64)]) {
+    if rejects.is_empty() {
+        return;
+    }
+    println!();
+    println!("{:<16} {:<28} {:>9}", "REJECTED BY", "REASON", "SAMPLES");
+    for (node, reason, count) in rejects {
+        println!("{node:<16} {reason:<28} {count:>9}");
     }
 }
 

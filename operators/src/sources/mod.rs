@@ -1,0 +1,1 @@
+//! Operators that bring data into a graph: simulated sensors, live devices, recordings.

@@ -1,0 +1,1 @@
+//! Operators that turn streams into other streams: resampling, point clouds.
