@@ -442,6 +442,7 @@ where
             outputs: &self.outputs,
             origin_ns: Cell::new(u64::MAX),
             rejects: &self.rejects,
+            period_ns: self.launch.rate_hz.map(|r| (1e9 / r) as u64),
         };
         let r = self.operator.step(&mut ctx);
         let took = now_ns().saturating_sub(t0);

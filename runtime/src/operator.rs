@@ -298,6 +298,19 @@ impl PortDecl {
             _m: PhantomData,
         }
     }
+    /// A queued input that may be left unconnected.
+    pub fn optional_queued_input<M: Message>(&mut self, name: &str) -> QueuedInput<M> {
+        let index = self.add_input(
+            name,
+            Box::new(FixedKind::<M>::new()),
+            false,
+            InputMode::Queued,
+        );
+        QueuedInput {
+            index,
+            _m: PhantomData,
+        }
+    }
     /// A required slice input read as its latest value.
     pub fn slice_input<M: SliceMessage>(&mut self, name: &str) -> SliceInput<M> {
         let index = self.add_input(
@@ -439,6 +452,8 @@ pub struct Ctx<'a> {
     pub(crate) origin_ns: Cell<u64>,
     /// Counters of the declared reject reasons.
     pub(crate) rejects: &'a [Cell<u64>],
+    /// The node's period when it is periodic.
+    pub(crate) period_ns: Option<u64>,
 }
 
 impl core::fmt::Debug for Ctx<'_> {
@@ -514,6 +529,31 @@ impl<'a> Ctx<'a> {
         };
         self.note_origin(dexflow_schemas::Stamped::header(h));
         Some((h, e))
+    }
+
+    /// The slice sample received before the latest one (held zero-copy, so an operator can pick
+    /// the nearer of two frames to a time).
+    pub fn previous_slice<M: SliceMessage>(
+        &self,
+        i: &SliceInput<M>,
+    ) -> Option<(&'a M::Header, &'a [M::Element])> {
+        let slot = self.inputs.get(i.index as usize)?;
+        let port = slot.port.as_ref()?.try_borrow().ok()?;
+        let raw = port.previous()?;
+        // SAFETY: as in `slice`; the previous sample stays held until the host receives again.
+        let (h, e) = unsafe {
+            (
+                &*(raw.fixed as *const M::Header),
+                core::slice::from_raw_parts(raw.elements as *const M::Element, raw.len),
+            )
+        };
+        self.note_origin(dexflow_schemas::Stamped::header(h));
+        Some((h, e))
+    }
+
+    /// The period of a periodic node, nanoseconds (`None` for input-triggered nodes).
+    pub fn period_ns(&self) -> Option<u64> {
+        self.period_ns
     }
 
     /// The latest slice sample only if it arrived since the last step.

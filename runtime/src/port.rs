@@ -31,6 +31,10 @@ pub struct EdgeParams {
     pub max_slice_len: usize,
 }
 
+/// Samples a subscriber may hold at once: the previous and the latest (so an operator can pick
+/// the nearer of two frames, zero-copy) plus the one being received.
+pub const BORROWED_SAMPLES: usize = 3;
+
 /// A port could not be opened.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum PortError {
@@ -77,6 +81,8 @@ pub trait InputPort {
     fn receive_one(&mut self) -> Result<bool, ReceiveFailure>;
     /// The held sample.
     fn held(&self) -> Option<RawSample>;
+    /// The sample held before the current one (kept for latest-value inputs).
+    fn previous(&self) -> Option<RawSample>;
     /// Releases the held sample.
     fn release(&mut self);
     /// Whether a sample is waiting (for spinning hosts).
@@ -301,6 +307,7 @@ struct TypedInput<
 > {
     subscriber: Subscriber<S, P, U>,
     held: Option<Sample<S, P, U>>,
+    previous: Option<Sample<S, P, U>>,
 }
 
 struct TypedOutput<
@@ -323,6 +330,7 @@ fn open_fixed_input<S: Service + 'static, M: Message>(
         .service_builder(&name)
         .publish_subscribe::<M>()
         .enable_safe_overflow(true)
+        .subscriber_max_borrowed_samples(BORROWED_SAMPLES)
         .subscriber_max_buffer_size(p.buffer)
         .history_size(1)
         .max_subscribers(p.max_subscribers)
@@ -337,6 +345,7 @@ fn open_fixed_input<S: Service + 'static, M: Message>(
     Ok(Box::new(TypedInput::<S, M, ()> {
         subscriber,
         held: None,
+        previous: None,
     }))
 }
 
@@ -351,6 +360,7 @@ fn open_slice_input<S: Service + 'static, M: SliceMessage>(
         .publish_subscribe::<[M::Element]>()
         .user_header::<M::Header>()
         .enable_safe_overflow(true)
+        .subscriber_max_borrowed_samples(BORROWED_SAMPLES)
         .subscriber_max_buffer_size(p.buffer)
         .history_size(1)
         .max_subscribers(p.max_subscribers)
@@ -365,6 +375,7 @@ fn open_slice_input<S: Service + 'static, M: SliceMessage>(
     Ok(Box::new(TypedInput::<S, [M::Element], M::Header> {
         subscriber,
         held: None,
+        previous: None,
     }))
 }
 
@@ -377,6 +388,7 @@ fn open_fixed_output<S: Service + 'static, M: Message>(
         .service_builder(&name)
         .publish_subscribe::<M>()
         .enable_safe_overflow(true)
+        .subscriber_max_borrowed_samples(BORROWED_SAMPLES)
         .subscriber_max_buffer_size(p.buffer)
         .history_size(1)
         .max_subscribers(p.max_subscribers)
@@ -408,6 +420,7 @@ fn open_slice_output<S: Service + 'static, M: SliceMessage>(
         .publish_subscribe::<[M::Element]>()
         .user_header::<M::Header>()
         .enable_safe_overflow(true)
+        .subscriber_max_borrowed_samples(BORROWED_SAMPLES)
         .subscriber_max_buffer_size(p.buffer)
         .history_size(1)
         .max_subscribers(p.max_subscribers)
@@ -433,12 +446,19 @@ fn open_slice_output<S: Service + 'static, M: SliceMessage>(
     }))
 }
 
-impl<S: Service + 'static, M: Message> InputPort for TypedInput<S, M, ()> {
-    fn receive_one(&mut self) -> Result<bool, ReceiveFailure> {
-        match self.subscriber.receive() {
+impl<S: Service + 'static, P, U> TypedInput<S, P, U>
+where
+    P: IceoryxSend + Debug + ?Sized + 'static,
+    U: Debug + ZeroCopySend + 'static,
+{
+    fn take_next(
+        &mut self,
+        next: Result<Option<Sample<S, P, U>>, impl Debug>,
+    ) -> Result<bool, ReceiveFailure> {
+        match next {
             Ok(Some(s)) => {
-                // Drop the old sample first so the subscriber never holds more than two.
-                self.held = None;
+                // The oldest goes first, so the subscriber never holds more than it may borrow.
+                self.previous = self.held.take();
                 self.held = Some(s);
                 Ok(true)
             }
@@ -446,18 +466,47 @@ impl<S: Service + 'static, M: Message> InputPort for TypedInput<S, M, ()> {
             Err(_) => Err(ReceiveFailure),
         }
     }
+}
+
+fn fixed_raw<S: Service + 'static, M: Message>(s: &Sample<S, M, ()>) -> RawSample {
+    let m: &M = s.payload();
+    RawSample {
+        header: m.header() as *const Header,
+        fixed: m as *const M as *const u8,
+        elements: core::ptr::null(),
+        len: 1,
+    }
+}
+
+fn slice_raw<S, E, U>(s: &Sample<S, [E], U>) -> RawSample
+where
+    S: Service + 'static,
+    E: Debug + ZeroCopySend + 'static,
+    U: Debug + ZeroCopySend + Stamped + 'static,
+{
+    let u: &U = s.user_header();
+    let e: &[E] = s.payload();
+    RawSample {
+        header: u.header() as *const Header,
+        fixed: u as *const U as *const u8,
+        elements: e.as_ptr() as *const u8,
+        len: e.len(),
+    }
+}
+
+impl<S: Service + 'static, M: Message> InputPort for TypedInput<S, M, ()> {
+    fn receive_one(&mut self) -> Result<bool, ReceiveFailure> {
+        let next = self.subscriber.receive();
+        self.take_next(next)
+    }
     fn held(&self) -> Option<RawSample> {
-        self.held.as_ref().map(|s| {
-            let m: &M = s.payload();
-            RawSample {
-                header: m.header() as *const Header,
-                fixed: m as *const M as *const u8,
-                elements: core::ptr::null(),
-                len: 1,
-            }
-        })
+        self.held.as_ref().map(fixed_raw::<S, M>)
+    }
+    fn previous(&self) -> Option<RawSample> {
+        self.previous.as_ref().map(fixed_raw::<S, M>)
     }
     fn release(&mut self) {
+        self.previous = None;
         self.held = None;
     }
     fn has_samples(&self) -> bool {
@@ -471,29 +520,17 @@ where
     U: Debug + ZeroCopySend + Stamped + 'static,
 {
     fn receive_one(&mut self) -> Result<bool, ReceiveFailure> {
-        match self.subscriber.receive() {
-            Ok(Some(s)) => {
-                self.held = None;
-                self.held = Some(s);
-                Ok(true)
-            }
-            Ok(None) => Ok(false),
-            Err(_) => Err(ReceiveFailure),
-        }
+        let next = self.subscriber.receive();
+        self.take_next(next)
     }
     fn held(&self) -> Option<RawSample> {
-        self.held.as_ref().map(|s| {
-            let u: &U = s.user_header();
-            let e: &[E] = s.payload();
-            RawSample {
-                header: u.header() as *const Header,
-                fixed: u as *const U as *const u8,
-                elements: e.as_ptr() as *const u8,
-                len: e.len(),
-            }
-        })
+        self.held.as_ref().map(slice_raw::<S, E, U>)
+    }
+    fn previous(&self) -> Option<RawSample> {
+        self.previous.as_ref().map(slice_raw::<S, E, U>)
     }
     fn release(&mut self) {
+        self.previous = None;
         self.held = None;
     }
     fn has_samples(&self) -> bool {

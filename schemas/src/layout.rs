@@ -120,6 +120,14 @@ pub fn layouts() -> Vec<TypeLayout> {
             arms: "[dexflow.ArmTarget.v1; 2]",
             hands: "[[f64; 16]; 2]",
         }),
+        layout!(StreamSkew {
+            header: "dexflow.Header.v1",
+            count: "u32",
+            missing: "u32",
+            spread_ns: "i64",
+            names: "[dexflow.FrameName.v1; 8]",
+            offset_ns: "[i64; 8]",
+        }),
         layout!(ActionChunk {
             header: "dexflow.Header.v1",
             horizon: "u32",
@@ -145,7 +153,7 @@ mod tests {
             "u8" => 1,
             "u16" => 2,
             "u32" | "f32" => 4,
-            "u64" | "f64" => 8,
+            "u64" | "i64" | "f64" => 8,
             other => *known
                 .get(other)
                 .unwrap_or_else(|| panic!("unknown type {other}")),

@@ -294,3 +294,30 @@ impl Message for HandJoints {}
 impl Message for RobotState {}
 impl Message for RobotCommand {}
 impl Message for ActionChunk {}
+
+/// Most streams a [`StreamSkew`] reports.
+pub const MAX_SKEW_STREAMS: usize = 8;
+
+/// How far, at one resampling grid time, each stream's samples were from it: the skew between
+/// streams that a resampler measures (`offset_ns[i]` = capture time of the nearest sample used
+/// for stream `i` minus the grid time; `i64::MIN` when the stream had no sample near it).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("dexflow.StreamSkew.v1")]
+pub struct StreamSkew {
+    /// Sample header; `capture_ns` is the grid time.
+    pub header: Header,
+    /// Streams in use.
+    pub count: u32,
+    /// Streams with no sample near the grid time.
+    pub missing: u32,
+    /// Largest minus smallest offset among the streams present, ns.
+    pub spread_ns: i64,
+    /// Stream names (output port names).
+    pub names: [FrameName; MAX_SKEW_STREAMS],
+    /// Offsets, ns.
+    pub offset_ns: [i64; MAX_SKEW_STREAMS],
+}
+
+stamped!(StreamSkew);
+impl Message for StreamSkew {}
