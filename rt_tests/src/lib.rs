@@ -160,20 +160,72 @@ pub fn wait_for<T>(timeout: Duration, what: &str, mut f: impl FnMut() -> Option<
     }
 }
 
-/// Files in /dev/shm (and iceoryx2's /tmp/iceoryx2 tree) that belong to an iceoryx2 prefix.
+/// Files in /dev/shm and anywhere under iceoryx2's /tmp/iceoryx2 tree that belong to an iceoryx2
+/// prefix (shared-memory segments, service and node records, event sockets).
 pub fn leftovers(prefix: &str) -> Vec<String> {
-    let mut found = Vec::new();
-    for dir in ["/dev/shm", "/tmp/iceoryx2/services", "/tmp/iceoryx2/nodes"] {
-        if let Ok(rd) = std::fs::read_dir(dir) {
-            for e in rd.flatten() {
-                let name = e.file_name().to_string_lossy().to_string();
-                if name.starts_with(prefix) {
-                    found.push(format!("{dir}/{name}"));
-                }
+    fn walk(dir: &Path, prefix: &str, depth: usize, found: &mut Vec<String>) {
+        let Ok(rd) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for e in rd.flatten() {
+            let path = e.path();
+            if e.file_name().to_string_lossy().starts_with(prefix) {
+                found.push(path.display().to_string());
+            }
+            if depth > 0 && path.is_dir() {
+                walk(&path, prefix, depth - 1, found);
             }
         }
     }
+    let mut found = Vec::new();
+    walk(Path::new("/dev/shm"), prefix, 0, &mut found);
+    walk(Path::new("/tmp/iceoryx2"), prefix, 3, &mut found);
+    found.sort();
     found
+}
+
+/// Node records (directories under /tmp/iceoryx2/nodes) of an iceoryx2 prefix.
+pub fn node_records(prefix: &str) -> usize {
+    let Ok(rd) = std::fs::read_dir("/tmp/iceoryx2/nodes") else {
+        return 0;
+    };
+    rd.flatten()
+        .filter(|e| e.path().is_dir())
+        .filter(|e| {
+            std::fs::read_dir(e.path())
+                .map(|d| {
+                    d.flatten()
+                        .any(|f| f.file_name().to_string_lossy().starts_with(prefix))
+                })
+                .unwrap_or(false)
+        })
+        .count()
+}
+
+/// The node record (directory under /tmp/iceoryx2/nodes) of the iceoryx2 node that process `pid`
+/// created in a prefix, if it exists.
+pub fn node_record_of(prefix: &str, pid: u32) -> Option<PathBuf> {
+    let needle = format!("process = {pid}\n");
+    std::fs::read_dir("/tmp/iceoryx2/nodes")
+        .ok()?
+        .flatten()
+        .map(|e| e.path())
+        .find(|d| {
+            std::fs::read(d.join(format!("{prefix}node.details")))
+                .map(|b| String::from_utf8_lossy(&b).contains(&needle))
+                .unwrap_or(false)
+        })
+}
+
+/// Shared-memory segments in /dev/shm of an iceoryx2 prefix.
+pub fn shm_segments(prefix: &str) -> usize {
+    std::fs::read_dir("/dev/shm")
+        .map(|d| {
+            d.flatten()
+                .filter(|e| e.file_name().to_string_lossy().starts_with(prefix))
+                .count()
+        })
+        .unwrap_or(0)
 }
 
 /// One row of `dexflow ps`: (node, pid, state, restarts).

@@ -32,6 +32,7 @@ fn a_node_killed_by_sigkill_is_restarted_and_nothing_is_left_in_shm() {
         ps(&p, "kill-test").filter(|r| r.len() == 3 && r.iter().all(|n| n.2 == "running"))
     });
     let relay = rows.iter().find(|r| r.0 == "relay").unwrap().1;
+    let record = node_record_of(&p, relay).expect("the relay's iceoryx2 node record");
     // SAFETY: killing the relay process the supervisor started.
     unsafe { libc::kill(relay as libc::pid_t, libc::SIGKILL) };
     let rows = wait_for(LONG, "the relay restarted", || {
@@ -42,6 +43,15 @@ fn a_node_killed_by_sigkill_is_restarted_and_nothing_is_left_in_shm() {
     });
     let new_pid = rows.iter().find(|r| r.0 == "relay").unwrap().1;
     assert_ne!(new_pid, relay);
+    // While the graph runs: the dead relay's node record, and with it its ports and shared
+    // memory, were reclaimed by the supervisor's sweep.
+    wait_for(LONG, "the dead relay's resources reclaimed", || {
+        (!record.exists()).then_some(())
+    });
+    assert!(
+        node_record_of(&p, new_pid).is_some(),
+        "the new relay has its own record"
+    );
     // The restarted relay carries data again: the sink's received count grows.
     let received = |p: &str| -> Option<u64> {
         let out = dexflow_cmd(
@@ -390,4 +400,71 @@ fn a_type_mismatch_between_two_processes_is_caught_when_the_port_opens() {
     let out = run.interrupt(LONG);
     assert!(out.status.success(), "{}", text(&out));
     assert_eq!(leftovers(&p), Vec::<String>::new());
+}
+
+#[test]
+fn a_restarted_node_that_hangs_is_held_to_its_ready_timeout() {
+    let p = prefix("hangrestart");
+    let marker = std::env::temp_dir().join(format!("dexflow-hang-{}", std::process::id()));
+    let _ = std::fs::remove_file(&marker);
+    let g = graph_file(
+        "hangrestart",
+        &format!(
+            r#"
+graph: hangrestart
+nodes:
+  source: {{ operator: diag.pose_source, rate_hz: 50 }}
+  relay:
+    operator: diag.fault
+    inputs: {{ pose: source/pose }}
+    ready_timeout_s: 1.0
+    restart: {{ policy: on_failure, max_restarts: 2, backoff_ms: 50 }}
+    config: {{ hang_start_if_file: "{}" }}
+"#,
+            marker.display()
+        ),
+    );
+    let run = Running::start(&p, g.to_str().unwrap(), &[]);
+    let rows = wait_for(LONG, "all nodes running", || {
+        ps(&p, "hangrestart").filter(|r| r.len() == 2 && r.iter().all(|n| n.2 == "running"))
+    });
+    std::fs::write(&marker, b"hang").unwrap();
+    let relay = rows.iter().find(|r| r.0 == "relay").unwrap().1;
+    // SAFETY: killing a process the supervisor started.
+    unsafe { libc::kill(relay as libc::pid_t, libc::SIGKILL) };
+    let out = run.wait(LONG);
+    let _ = std::fs::remove_file(&marker);
+    let t = text(&out);
+    assert!(!out.status.success(), "{t}");
+    assert_eq!(
+        t.matches("did not become ready within 1 s of its restart")
+            .count(),
+        2,
+        "{t}"
+    );
+    assert!(
+        t.contains("node `relay` was killed by signal 9 after 2 restarts"),
+        "{t}"
+    );
+    assert_eq!(leftovers(&p), Vec::<String>::new());
+}
+
+#[test]
+fn check_gives_up_on_an_executable_that_never_answers() {
+    let dir = std::env::temp_dir().join(format!("dexflow-hang-exe-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let exe = dir.join("hang.sh");
+    std::fs::write(&exe, "#!/bin/sh\nsleep 60\n").unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&exe, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let g = dir.join("g.yaml");
+    std::fs::write(
+        &g,
+        "graph: hangexe\nnodes:\n  a: { exe: ./hang.sh, rate_hz: 10 }\n",
+    )
+    .unwrap();
+    let out = dexflow_cmd(&prefix("hangexe"), &["check", g.to_str().unwrap()], LONG);
+    let t = text(&out);
+    assert_eq!(out.status.code(), Some(1), "{t}");
+    assert!(t.contains("did not answer within 10 s"), "{t}");
 }

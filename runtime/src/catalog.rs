@@ -88,7 +88,7 @@ pub fn describe_external(
     exe: &Path,
     config: &serde_json::Value,
 ) -> Result<Result<OperatorDescription, ConfigError>, String> {
-    use std::io::Write;
+    use std::io::{Read, Write};
     use std::process::{Command, Stdio};
     let mut child = Command::new(exe)
         .arg(DESCRIBE_FLAG)
@@ -101,10 +101,47 @@ pub fn describe_external(
         // A child that exits early closes its end; the exit status below says why.
         let _ = stdin.write_all(config.to_string().as_bytes());
     }
-    let out = child
-        .wait_with_output()
-        .map_err(|e| format!("`{}` did not answer: {e}", exe.display()))?;
-    let text = String::from_utf8_lossy(&out.stdout);
+    // Read at most DESCRIBE_MAX_BYTES of each stream on threads, so an executable that prints
+    // without end cannot grow memory, and one that never answers cannot hang the checker.
+    let cap = |stream: Option<Box<dyn Read + Send>>| {
+        std::thread::spawn(move || {
+            let mut buf = Vec::new();
+            if let Some(s) = stream {
+                let _ = s.take(DESCRIBE_MAX_BYTES).read_to_end(&mut buf);
+            }
+            buf
+        })
+    };
+    let out_reader = cap(child
+        .stdout
+        .take()
+        .map(|s| Box::new(s) as Box<dyn Read + Send>));
+    let err_reader = cap(child
+        .stderr
+        .take()
+        .map(|s| Box::new(s) as Box<dyn Read + Send>));
+    let deadline = std::time::Instant::now() + DESCRIBE_TIMEOUT;
+    let status = loop {
+        match child.try_wait() {
+            Ok(Some(status)) => break status,
+            Ok(None) if std::time::Instant::now() < deadline => {
+                std::thread::sleep(std::time::Duration::from_millis(10))
+            }
+            Ok(None) => {
+                let _ = child.kill();
+                let _ = child.wait();
+                return Err(format!(
+                    "`{} {DESCRIBE_FLAG}` did not answer within {} s; a dexflow operator executable answers at once",
+                    exe.display(),
+                    DESCRIBE_TIMEOUT.as_secs()
+                ));
+            }
+            Err(e) => return Err(format!("`{}` did not answer: {e}", exe.display())),
+        }
+    };
+    let stdout = out_reader.join().unwrap_or_default();
+    let stderr = err_reader.join().unwrap_or_default();
+    let text = String::from_utf8_lossy(&stdout);
     match serde_json::from_str::<DescribeAnswer>(text.trim()) {
         Ok(DescribeAnswer::Ok(d)) => Ok(Ok(d)),
         Ok(DescribeAnswer::ConfigError(e)) => Ok(Err(e)),
@@ -112,11 +149,16 @@ pub fn describe_external(
             "`{}` is not a dexflow operator executable: `{} {DESCRIBE_FLAG}` exited with {} and printed no description{}",
             exe.display(),
             exe.display(),
-            out.status,
-            first_line(&out.stderr)
+            status,
+            first_line(&stderr)
         )),
     }
 }
+
+/// How long an operator executable may take to describe itself.
+pub const DESCRIBE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
+/// The most output read from an operator executable's description, per stream.
+pub const DESCRIBE_MAX_BYTES: u64 = 1 << 20;
 
 fn first_line(bytes: &[u8]) -> String {
     let s = String::from_utf8_lossy(bytes);

@@ -120,6 +120,8 @@ pub struct Host<S: Transport, O: Operator> {
     started_ns: u64,
     last_step_ns: u64,
     next_housekeeping_ns: u64,
+    /// The operator's port declaration (its handles carry this id).
+    decl_id: u32,
     /// Reject reasons declared by the operator, and their counters.
     reject_names: Vec<String>,
     rejects: Vec<Cell<u64>>,
@@ -333,6 +335,7 @@ where
             started_ns: now,
             last_step_ns: now,
             next_housekeeping_ns: now,
+            decl_id: decl.id,
             reject_names: decl.rejects.clone(),
             rejects: decl.rejects.iter().map(|_| Cell::new(0)).collect(),
             idle_misses: 0,
@@ -443,6 +446,7 @@ where
             origin_ns: Cell::new(u64::MAX),
             rejects: &self.rejects,
             period_ns: self.launch.rate_hz.map(|r| (1e9 / r) as u64),
+            decl: self.decl_id,
         };
         let r = self.operator.step(&mut ctx);
         let took = now_ns().saturating_sub(t0);

@@ -167,8 +167,9 @@ pub(crate) struct DeclaredOutput {
 
 /// The ports an operator declares in [`Operator::new`], and the reasons for which it rejects
 /// input at its boundary.
-#[derive(Default)]
 pub struct PortDecl {
+    /// Unique in the process: a handle only works with the `Ctx` of the declaration that made it.
+    pub(crate) id: u32,
     pub(crate) inputs: Vec<DeclaredInput>,
     pub(crate) outputs: Vec<DeclaredOutput>,
     pub(crate) rejects: Vec<String>,
@@ -180,6 +181,13 @@ pub struct PortDecl {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RejectReason {
     index: u16,
+    decl: u32,
+}
+
+impl Default for PortDecl {
+    fn default() -> Self {
+        Self::new()
+    }
 }
 
 impl core::fmt::Debug for PortDecl {
@@ -196,37 +204,48 @@ impl core::fmt::Debug for PortDecl {
 #[derive(Debug)]
 pub struct Input<M> {
     index: u16,
+    decl: u32,
     _m: PhantomData<fn() -> M>,
 }
 /// A fixed-size input read sample by sample.
 #[derive(Debug)]
 pub struct QueuedInput<M> {
     index: u16,
+    decl: u32,
     _m: PhantomData<fn() -> M>,
 }
 /// A slice input (RGB-D frames, point clouds) read as its latest value.
 #[derive(Debug)]
 pub struct SliceInput<M> {
     index: u16,
+    decl: u32,
     _m: PhantomData<fn() -> M>,
 }
 /// A fixed-size output.
 #[derive(Debug)]
 pub struct Output<M> {
     index: u16,
+    decl: u32,
     _m: PhantomData<fn() -> M>,
 }
 /// A slice output.
 #[derive(Debug)]
 pub struct SliceOutput<M> {
     index: u16,
+    decl: u32,
     _m: PhantomData<fn() -> M>,
 }
 
 impl PortDecl {
     /// A new, empty declaration.
     pub fn new() -> Self {
-        Self::default()
+        static NEXT: core::sync::atomic::AtomicU32 = core::sync::atomic::AtomicU32::new(1);
+        Self {
+            id: NEXT.fetch_add(1, core::sync::atomic::Ordering::Relaxed),
+            inputs: Vec::new(),
+            outputs: Vec::new(),
+            rejects: Vec::new(),
+        }
     }
 
     fn add_input(
@@ -269,6 +288,7 @@ impl PortDecl {
         );
         Input {
             index,
+            decl: self.id,
             _m: PhantomData,
         }
     }
@@ -282,6 +302,7 @@ impl PortDecl {
         );
         Input {
             index,
+            decl: self.id,
             _m: PhantomData,
         }
     }
@@ -295,6 +316,7 @@ impl PortDecl {
         );
         QueuedInput {
             index,
+            decl: self.id,
             _m: PhantomData,
         }
     }
@@ -308,6 +330,7 @@ impl PortDecl {
         );
         QueuedInput {
             index,
+            decl: self.id,
             _m: PhantomData,
         }
     }
@@ -321,6 +344,7 @@ impl PortDecl {
         );
         SliceInput {
             index,
+            decl: self.id,
             _m: PhantomData,
         }
     }
@@ -334,6 +358,7 @@ impl PortDecl {
         );
         SliceInput {
             index,
+            decl: self.id,
             _m: PhantomData,
         }
     }
@@ -342,6 +367,7 @@ impl PortDecl {
         let index = self.add_output(name, Box::new(FixedKind::<M>::new()), None);
         Output {
             index,
+            decl: self.id,
             _m: PhantomData,
         }
     }
@@ -350,6 +376,7 @@ impl PortDecl {
         let index = self.add_output(name, Box::new(SliceKind::<M>::new()), Some(max_len));
         SliceOutput {
             index,
+            decl: self.id,
             _m: PhantomData,
         }
     }
@@ -366,6 +393,7 @@ impl PortDecl {
         };
         RejectReason {
             index: index as u16,
+            decl: self.id,
         }
     }
 
@@ -454,6 +482,8 @@ pub struct Ctx<'a> {
     pub(crate) rejects: &'a [Cell<u64>],
     /// The node's period when it is periodic.
     pub(crate) period_ns: Option<u64>,
+    /// The declaration whose handles this context accepts.
+    pub(crate) decl: u32,
 }
 
 impl core::fmt::Debug for Ctx<'_> {
@@ -475,6 +505,16 @@ impl<'a> Ctx<'a> {
         self.tick
     }
 
+    /// The slot index of a handle, or one past every slot when the handle belongs to another
+    /// declaration (then every lookup fails instead of reinterpreting another port's samples).
+    fn idx(&self, index: u16, decl: u32) -> usize {
+        if decl == self.decl {
+            usize::from(index)
+        } else {
+            usize::MAX
+        }
+    }
+
     fn note_origin(&self, h: &Header) {
         let o = if h.origin_ns != 0 {
             h.origin_ns
@@ -486,8 +526,8 @@ impl<'a> Ctx<'a> {
         }
     }
 
-    fn held(&self, index: u16) -> Option<crate::port::RawSample> {
-        let slot = self.inputs.get(index as usize)?;
+    fn held(&self, index: usize) -> Option<crate::port::RawSample> {
+        let slot = self.inputs.get(index)?;
         // Latest-mode ports are only changed by the host between steps, so a shared borrow here
         // cannot alias a mutation.
         let port = slot.port.as_ref()?.try_borrow().ok()?;
@@ -496,7 +536,7 @@ impl<'a> Ctx<'a> {
 
     /// The latest sample of the input (it may be old: see [`Ctx::is_stale`]).
     pub fn input<M: Message>(&self, i: &Input<M>) -> Option<&'a M> {
-        let raw = self.held(i.index)?;
+        let raw = self.held(self.idx(i.index, i.decl))?;
         // SAFETY: the port was opened with `FixedKind<M>` for this index, and the sample stays
         // held (and mapped) until the host receives again, after this step.
         let m: &'a M = unsafe { &*(raw.fixed as *const M) };
@@ -506,7 +546,7 @@ impl<'a> Ctx<'a> {
 
     /// The latest sample only if it arrived since the last step.
     pub fn fresh<M: Message>(&self, i: &Input<M>) -> Option<&'a M> {
-        let slot = self.inputs.get(i.index as usize)?;
+        let slot = self.inputs.get(self.idx(i.index, i.decl))?;
         if slot.fresh.get() {
             self.input(i)
         } else {
@@ -519,7 +559,7 @@ impl<'a> Ctx<'a> {
         &self,
         i: &SliceInput<M>,
     ) -> Option<(&'a M::Header, &'a [M::Element])> {
-        let raw = self.held(i.index)?;
+        let raw = self.held(self.idx(i.index, i.decl))?;
         // SAFETY: as in `input`, with the port opened as `SliceKind<M>`.
         let (h, e) = unsafe {
             (
@@ -537,7 +577,7 @@ impl<'a> Ctx<'a> {
         &self,
         i: &SliceInput<M>,
     ) -> Option<(&'a M::Header, &'a [M::Element])> {
-        let slot = self.inputs.get(i.index as usize)?;
+        let slot = self.inputs.get(self.idx(i.index, i.decl))?;
         let port = slot.port.as_ref()?.try_borrow().ok()?;
         let raw = port.previous()?;
         // SAFETY: as in `slice`; the previous sample stays held until the host receives again.
@@ -561,7 +601,7 @@ impl<'a> Ctx<'a> {
         &self,
         i: &SliceInput<M>,
     ) -> Option<(&'a M::Header, &'a [M::Element])> {
-        let slot = self.inputs.get(i.index as usize)?;
+        let slot = self.inputs.get(self.idx(i.index, i.decl))?;
         if slot.fresh.get() {
             self.slice(i)
         } else {
@@ -571,7 +611,7 @@ impl<'a> Ctx<'a> {
 
     /// Takes every pending sample of a queued input, oldest first. Returns how many.
     pub fn for_each<M: Message>(&self, i: &QueuedInput<M>, mut f: impl FnMut(&M)) -> usize {
-        let Some(slot) = self.inputs.get(i.index as usize) else {
+        let Some(slot) = self.inputs.get(self.idx(i.index, i.decl)) else {
             return 0;
         };
         let Some(cell) = slot.port.as_ref() else {
@@ -602,20 +642,20 @@ impl<'a> Ctx<'a> {
     /// Whether the input has had no sample within its deadline (or none at all yet).
     pub fn is_stale<M>(&self, i: &Input<M>) -> bool {
         self.inputs
-            .get(i.index as usize)
+            .get(self.idx(i.index, i.decl))
             .is_none_or(|s| s.stale.get() || s.last_rx_ns.get() == 0)
     }
 
     /// Whether a slice input is stale (see [`Ctx::is_stale`]).
     pub fn is_slice_stale<M>(&self, i: &SliceInput<M>) -> bool {
         self.inputs
-            .get(i.index as usize)
+            .get(self.idx(i.index, i.decl))
             .is_none_or(|s| s.stale.get() || s.last_rx_ns.get() == 0)
     }
 
     /// Counts one rejected input sample for `reason`.
     pub fn reject(&self, reason: RejectReason) {
-        if let Some(c) = self.rejects.get(reason.index as usize) {
+        if let Some(c) = self.rejects.get(self.idx(reason.index, reason.decl)) {
             c.set(c.get() + 1);
         }
     }
@@ -623,7 +663,7 @@ impl<'a> Ctx<'a> {
     /// Whether an optional input is connected in the graph.
     pub fn is_connected<M>(&self, i: &Input<M>) -> bool {
         self.inputs
-            .get(i.index as usize)
+            .get(self.idx(i.index, i.decl))
             .is_some_and(|s| s.port.is_some())
     }
 
@@ -642,7 +682,7 @@ impl<'a> Ctx<'a> {
     pub fn send<M: Message>(&self, o: &Output<M>, msg: &M) -> Result<(), StepError> {
         let slot = self
             .outputs
-            .get(o.index as usize)
+            .get(self.idx(o.index, o.decl))
             .ok_or(StepError::Send(o.index))?;
         let mut port = slot
             .port
@@ -670,7 +710,7 @@ impl<'a> Ctx<'a> {
     ) -> Result<(), StepError> {
         let slot = self
             .outputs
-            .get(o.index as usize)
+            .get(self.idx(o.index, o.decl))
             .ok_or(StepError::Send(o.index))?;
         let mut port = slot
             .port

@@ -90,6 +90,8 @@ struct Supervised {
     restart_at: Option<Instant>,
     started: Instant,
     ready: bool,
+    /// Killed for not becoming ready in time (the kill is sent once).
+    killed_unready: bool,
     tail: Arc<Mutex<VecDeque<String>>>,
     stats: Subscriber<ipc::Service, NodeStats, ()>,
     last_stats: Option<NodeStats>,
@@ -176,6 +178,7 @@ impl Supervised {
         self.state = supervised_state::STARTING;
         self.started = Instant::now();
         self.ready = false;
+        self.killed_unready = false;
         self.restart_at = None;
         Ok(())
     }
@@ -290,6 +293,7 @@ pub fn run(graph: &CheckedGraph, opts: &RunOptions) -> Result<RunSummary, RunErr
                 restart_at: None,
                 started: Instant::now(),
                 ready: false,
+                killed_unready: false,
                 tail: Arc::new(Mutex::new(VecDeque::new())),
                 stats,
                 last_stats: None,
@@ -360,7 +364,9 @@ fn supervise(
                 });
             }
         }
-        answer_control(server, nodes, graph);
+        if answer_control(server, nodes, graph) {
+            return Ok(());
+        }
         if all {
             break;
         }
@@ -386,6 +392,21 @@ fn supervise(
         let mut exited = false;
         for n in nodes.values_mut() {
             n.poll_stats();
+            // A restarted node is held to its ready timeout like a first start: one that hangs
+            // is killed, and its exit goes through the restart policy below.
+            if n.state == supervised_state::STARTING
+                && !n.ready
+                && !n.killed_unready
+                && n.child.is_some()
+                && n.started.elapsed().as_secs_f64() > n.launch.ready_timeout_s
+            {
+                n.killed_unready = true;
+                eprintln!(
+                    "dexflow: node `{}` did not become ready within {} s of its restart; killing it",
+                    n.launch.node, n.launch.ready_timeout_s
+                );
+                signal(n.pid, libc::SIGKILL);
+            }
             if let Some(status) = n.child.as_mut().and_then(|c| c.try_wait().ok().flatten()) {
                 exited = true;
                 let code = exit_code(status);

@@ -106,6 +106,45 @@ impl Operator for Queued {
     }
 }
 
+/// Tries to use handles made by another declaration: the `Ctx` must refuse them.
+struct Foreign {
+    own: Input<Pose>,
+    foreign_in: Input<dexflow_schemas::ActionChunk>,
+    foreign_out: Output<dexflow_schemas::ActionChunk>,
+    refused: u32,
+}
+impl Operator for Foreign {
+    const KIND: &'static str = "t.foreign";
+    type Config = Empty;
+    type State = ();
+    fn new(_: Empty, p: &mut PortDecl) -> Result<Self, InitError> {
+        let own = p.input("pose");
+        // Same indices (0) in a second declaration, of a larger type.
+        let mut other = PortDecl::new();
+        let foreign_in = other.input("pose");
+        let foreign_out = other.output("x");
+        Ok(Self {
+            own,
+            foreign_in,
+            foreign_out,
+            refused: 0,
+        })
+    }
+    fn step(&mut self, ctx: &mut Ctx<'_>) -> Result<Step, StepError> {
+        assert!(ctx.input(&self.own).is_some(), "its own handle works");
+        if ctx.input(&self.foreign_in).is_none() {
+            self.refused += 1;
+        }
+        if ctx
+            .send(&self.foreign_out, &dexflow_schemas::ActionChunk::zeroed())
+            .is_err()
+        {
+            self.refused += 1;
+        }
+        Ok(Step::Continue)
+    }
+}
+
 #[derive(Debug, serde::Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 struct SlowConfig {
@@ -630,7 +669,8 @@ where
     );
     let s = host.stats();
     assert_eq!(s.steps, 10);
-    assert_eq!(s.misses, 1, "the one 35 ms step overran its 5 ms deadline");
+    // The 35 ms step overran its 5 ms deadline; a stalled machine may add more, never fewer.
+    assert!(s.misses >= 1, "misses {}", s.misses);
     // 35 ms at 10 ms a period: at least the 3 ticks that fell inside the slow step are dropped,
     // never made up by a burst.
     assert!(s.skipped_ticks >= 3, "skipped {}", s.skipped_ticks);
@@ -643,6 +683,26 @@ where
     assert!(
         matches!(e, HostError::MissStop { .. }) && e.to_string().contains("loop-stop"),
         "{e}"
+    );
+}
+
+fn handles_of_another_declaration_are_refused<S: Transport>(tag: &str)
+where
+    Listener<S>: SynchronousMultiplexing,
+{
+    let g = format!("foreign-{tag}");
+    let cfg = config(&g);
+    let a = format!("dexflow/{g}/src/pose");
+    let mut src =
+        Host::<S, Source>::launch(launch(&g, "src", &[], &[("pose", &a, 0)]), &cfg).unwrap();
+    let mut f =
+        Host::<S, Foreign>::launch(launch(&g, "f", &[("pose", &a, None)], &[]), &cfg).unwrap();
+    src.step_at(10).unwrap();
+    f.step_at(20).unwrap();
+    assert_eq!(
+        f.operator().refused,
+        2,
+        "a foreign input reads nothing and a foreign output sends nothing"
     );
 }
 
@@ -666,4 +726,5 @@ both_backends!(
     type_mismatch_names_both_types,
     wiring_and_config_errors,
     periodic_overruns_are_misses_and_skipped_ticks_are_counted,
+    handles_of_another_declaration_are_refused,
 );

@@ -24,6 +24,10 @@ pub struct FaultConfig {
     /// Refuse to start with this message (a node that never becomes ready).
     #[serde(default)]
     pub fail_start: Option<String>,
+    /// Hang in `start` (for an hour) while this file exists: a node that comes up once and hangs
+    /// on its restart, armed by a test between the two.
+    #[serde(default)]
+    pub hang_start_if_file: Option<String>,
 }
 
 /// Forwards poses like a relay while injecting the faults its config asks for.
@@ -52,6 +56,11 @@ impl Operator for Fault {
     }
     fn start(&mut self) -> Result<(), InitError> {
         std::thread::sleep(std::time::Duration::from_millis(self.c.start_delay_ms));
+        if let Some(f) = &self.c.hang_start_if_file
+            && std::path::Path::new(f).exists()
+        {
+            std::thread::sleep(std::time::Duration::from_secs(3600));
+        }
         match &self.c.fail_start {
             Some(m) => Err(InitError::Other(m.clone())),
             None => Ok(()),

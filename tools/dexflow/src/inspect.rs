@@ -261,7 +261,11 @@ fn resolve_topic(topic: &str, graph: Option<&str>) -> Result<String> {
 }
 
 /// Calls `f` with the header and a one-line rendering of every sample of `service`.
-fn watch(service: &str, mut f: impl FnMut(&Header, &dyn Fn() -> String) -> bool) -> Result<()> {
+fn watch(
+    service: &str,
+    until: Option<Instant>,
+    mut f: impl FnMut(&Header, &dyn Fn() -> String) -> bool,
+) -> Result<()> {
     quiet_iceoryx();
     let config = iceoryx_config();
     let name = ServiceName::new(service)?;
@@ -275,14 +279,14 @@ fn watch(service: &str, mut f: impl FnMut(&Header, &dyn Fn() -> String) -> bool)
     macro_rules! fixed {
         ($($t:ty),*) => {$(
             if ty == dexflow_schemas::message_type_name::<$t>() {
-                return watch_fixed::<$t>(&node, &name, &mut f);
+                return watch_fixed::<$t>(&node, &name, until, &mut f);
             }
         )*};
     }
     macro_rules! slice {
         ($($t:ty),*) => {$(
             if ty == dexflow_schemas::slice_message_type_name::<$t>() {
-                return watch_slice::<$t>(&node, &name, &mut f);
+                return watch_slice::<$t>(&node, &name, until, &mut f);
             }
         )*};
     }
@@ -302,6 +306,7 @@ fn watch(service: &str, mut f: impl FnMut(&Header, &dyn Fn() -> String) -> bool)
 fn watch_fixed<M: Message>(
     node: &Node<ipc::Service>,
     name: &ServiceName,
+    until: Option<Instant>,
     f: &mut impl FnMut(&Header, &dyn Fn() -> String) -> bool,
 ) -> Result<()> {
     let sub = node
@@ -309,13 +314,17 @@ fn watch_fixed<M: Message>(
         .publish_subscribe::<M>()
         .open()?
         .subscriber_builder()
-        .create()?;
+        .create()
+        .map_err(|e| subscriber_error(name, e))?;
     loop {
         while let Some(s) = sub.receive()? {
             let m = *s.payload();
             if !f(m.header(), &|| format!("{m:?}")) {
                 return Ok(());
             }
+        }
+        if until.is_some_and(|u| Instant::now() >= u) {
+            return Ok(());
         }
         std::thread::sleep(Duration::from_millis(2));
     }
@@ -324,6 +333,7 @@ fn watch_fixed<M: Message>(
 fn watch_slice<M: SliceMessage>(
     node: &Node<ipc::Service>,
     name: &ServiceName,
+    until: Option<Instant>,
     f: &mut impl FnMut(&Header, &dyn Fn() -> String) -> bool,
 ) -> Result<()> {
     let sub = node
@@ -332,7 +342,8 @@ fn watch_slice<M: SliceMessage>(
         .user_header::<M::Header>()
         .open()?
         .subscriber_builder()
-        .create()?;
+        .create()
+        .map_err(|e| subscriber_error(name, e))?;
     loop {
         while let Some(s) = sub.receive()? {
             let h = *s.user_header();
@@ -341,7 +352,23 @@ fn watch_slice<M: SliceMessage>(
                 return Ok(());
             }
         }
+        if until.is_some_and(|u| Instant::now() >= u) {
+            return Ok(());
+        }
         std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+fn subscriber_error(name: &ServiceName, e: impl core::fmt::Debug) -> anyhow::Error {
+    let text = format!("{e:?}");
+    if text.contains("ExceedsMaxSupportedSubscribers") {
+        anyhow::anyhow!(
+            "stream `{name}` already has its most subscribers (its consumers in the graph plus {} for tools); \
+             close another `dexflow echo` / `hz` or client of it first",
+            dexflow_runtime::launch::EXTRA_SUBSCRIBERS
+        )
+    } else {
+        anyhow::anyhow!("cannot subscribe to `{name}`: {text}")
     }
 }
 
@@ -352,7 +379,7 @@ pub fn echo(
 ) -> Result<std::process::ExitCode> {
     let service = resolve_topic(topic, graph)?;
     let mut n = 0u64;
-    watch(&service, |_, render| {
+    watch(&service, None, |_, render| {
         println!("{}", render());
         n += 1;
         count.is_none_or(|c| n < c)
@@ -366,29 +393,15 @@ pub fn hz(
     duration: Option<Duration>,
 ) -> Result<std::process::ExitCode> {
     let service = resolve_topic(topic, graph)?;
-    let start = Instant::now();
+    let until = duration.map(|d| Instant::now() + d);
     let mut window_start = Instant::now();
-    let mut first: Option<u64> = None;
-    let mut last = 0u64;
-    let mut n = 0u64;
-    let mut window = 0u64;
-    watch(&service, |h, _| {
+    let (mut first, mut last, mut n, mut window) = (None::<u64>, 0u64, 0u64, 0u64);
+    watch(&service, until, |h, _| {
         first.get_or_insert(h.capture_ns);
         last = h.capture_ns;
         n += 1;
         window += 1;
-        if let Some(d) = duration {
-            if start.elapsed() >= d {
-                let span = (last - first.unwrap_or(last)) as f64 * 1e-9;
-                let rate = if span > 0.0 {
-                    (n - 1) as f64 / span
-                } else {
-                    0.0
-                };
-                println!("{service}: {rate:.2} Hz over {n} samples");
-                return false;
-            }
-        } else if window_start.elapsed() >= Duration::from_secs(1) {
+        if duration.is_none() && window_start.elapsed() >= Duration::from_secs(1) {
             println!(
                 "{service}: {:.2} Hz",
                 window as f64 / window_start.elapsed().as_secs_f64()
@@ -398,6 +411,18 @@ pub fn hz(
         }
         true
     })?;
+    if let Some(d) = duration {
+        // The rate from the capture stamps: the spacing of the data, not of its delivery.
+        let span = first.map_or(0.0, |f| (last - f) as f64 * 1e-9);
+        if n < 2 || span <= 0.0 {
+            println!("{service}: no rate: {n} samples in {d:?}");
+        } else {
+            println!(
+                "{service}: {:.2} Hz over {n} samples",
+                (n - 1) as f64 / span
+            );
+        }
+    }
     Ok(std::process::ExitCode::SUCCESS)
 }
 
