@@ -1,9 +1,8 @@
 #!/usr/bin/env bash
 # The main job: check and run the main graph on simulated inputs, then print per-node figures.
-# Usage: tools/run.sh [GRAPH] [DURATION]
+# Usage: tools/run.sh [GRAPH] [DURATION]. Needs only the Rust toolchain.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash tools/setup.sh
 graph="${1:-graphs/pose_pipeline.yaml}"
 duration="${2:-10s}"
 cargo build --release --workspace --bins
