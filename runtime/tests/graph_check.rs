@@ -6,7 +6,8 @@ use std::path::{Path, PathBuf};
 
 use dexflow_runtime::catalog::{Catalog, ConfigError, OperatorDescription, PathSegment, PortInfo};
 use dexflow_runtime::graph::{
-    CheckedGraph, Diagnostic, check, check_file, load_str, render_diagnostics,
+    CheckedGraph, Diagnostic, check, check_file, check_str, load_str, load_str_partial,
+    render_diagnostics,
 };
 use serde::Deserialize;
 use serde::de::DeserializeOwned;
@@ -636,11 +637,31 @@ fn impossible_rates_and_deadlines() {
             "  g: { operator: source.counter, rate_hz: 10000, deadline_ms: .inf }",
         ],
         &[
-            (3, 43, "impossible rate_hz 0 for node `a`"),
-            (4, 43, "impossible rate_hz -1 for node `b`"),
-            (5, 43, "impossible rate_hz 20000 for node `c`"),
-            (6, 43, "impossible rate_hz inf for node `d`"),
-            (7, 43, "impossible rate_hz NaN for node `e`"),
+            (
+                3,
+                43,
+                "impossible rate_hz 0 for node `a`: rate_hz must be in [0.001, 10000]",
+            ),
+            (
+                4,
+                43,
+                "impossible rate_hz -1 for node `b`: rate_hz must be in [0.001, 10000]",
+            ),
+            (
+                5,
+                43,
+                "impossible rate_hz 20000 for node `c`: rate_hz must be in [0.001, 10000]",
+            ),
+            (
+                6,
+                43,
+                "impossible rate_hz inf for node `d`: rate_hz must be in [0.001, 10000]",
+            ),
+            (
+                7,
+                43,
+                "impossible rate_hz NaN for node `e`: rate_hz must be in [0.001, 10000]",
+            ),
             (7, 62, "impossible deadline_ms 0 for node `e`"),
             (9, 63, "impossible deadline_ms inf for node `g`"),
         ],
@@ -792,7 +813,11 @@ fn every_error_is_reported_at_once() {
         &[
             (1, 8, "invalid graph name `_g`"),
             (4, 20, "unknown operator kind `source.countr`"),
-            (4, 55, "impossible rate_hz 0 for node `cam`"),
+            (
+                4,
+                55,
+                "impossible rate_hz 0 for node `cam`: rate_hz must be in [0.001, 10000]",
+            ),
             (5, 64, "cycle with no delay: m -> s -> m"),
             (
                 6,
@@ -803,6 +828,323 @@ fn every_error_is_reported_at_once() {
             (7, 76, "queue 0 of input `value` of `l` is out of range"),
         ],
     );
+}
+
+#[test]
+fn rates_below_one_millihertz_are_refused() {
+    let all = expect(
+        &[
+            "graph: g",
+            "nodes:",
+            "  a: { operator: source.counter, rate_hz: 1e-300 }",
+            "  b: { operator: source.counter, rate_hz: 0.0009 }",
+        ],
+        &[
+            (
+                3,
+                43,
+                "impossible rate_hz 1e-300 for node `a`: rate_hz must be in [0.001, 10000]",
+            ),
+            (
+                4,
+                43,
+                "impossible rate_hz 0.0009 for node `b`: rate_hz must be in [0.001, 10000]",
+            ),
+        ],
+    );
+    assert_eq!(
+        all[0].help.as_deref(),
+        Some("use steps per second from 0.001 (a period of 1000 s) to 10000 (a period of 0.1 ms)")
+    );
+    // Both bounds are accepted, and the scheduler takes them.
+    checked(&[
+        "graph: g",
+        "nodes:",
+        "  a: { operator: source.counter, rate_hz: 0.001 }",
+        "  b: { operator: source.counter, rate_hz: 10000 }",
+    ]);
+    for rate in [0.001, 10_000.0] {
+        assert!(dexflow_runtime::clock::Periodic::from_rate(0, rate).is_ok());
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Loader and checker errors in one run.
+
+/// Load (keeping what loads) and check, as `dexflow check` does: every error of both.
+fn all_errors(lines: &[&str]) -> Vec<Diagnostic> {
+    match check_str(Path::new("g.yaml"), &text(lines), &TestCatalog) {
+        Ok(_) => panic!("expected errors, the graph passed:\n{}", text(lines)),
+        Err(e) => e,
+    }
+}
+
+fn expect_all(lines: &[&str], want: &[(usize, usize, &str)]) -> Vec<Diagnostic> {
+    let all = all_errors(lines);
+    let want: Vec<(usize, usize, String)> = want
+        .iter()
+        .map(|(l, c, m)| (*l, *c, (*m).to_owned()))
+        .collect();
+    assert_eq!(summary(&all), want, "\n{}", render_diagnostics(&all));
+    all
+}
+
+#[test]
+fn loader_and_checker_errors_are_reported_in_one_run() {
+    let lines = [
+        "graph: g",
+        "nodes:",
+        "  a: { operator: source.counter, rate: 1 }",
+        "  b: { operator: source.countr, rate_hz: 1 }",
+        "  c: { operator: source.counter, rate_hz: 1 }",
+        "  d: { operator: sink.log, inputs: { value: c/count, extra: c/count } }",
+        "  e: { operator: merge.add, inputs: { a: c/count, b: f/y } }",
+        "  f: { operator: transform.scale, inputs: { x: e/sum }, config: { factor: 1 } }",
+    ];
+    let want = [
+        (3, 34, "unknown field `rate`".to_owned()),
+        (4, 18, "unknown operator kind `source.countr`".to_owned()),
+        (
+            6,
+            61,
+            "message type mismatch: input `extra` of `d` takes `test.Pose.v1`, but `c/count` publishes `test.Count.v1`"
+                .to_owned(),
+        ),
+        (7, 51, "cycle with no delay: e -> f -> e".to_owned()),
+    ];
+
+    // Through a file on disk, as `dexflow check FILE` runs it.
+    let dir = std::env::temp_dir().join(format!(
+        "dexflow-graph-check-{}-both-phases",
+        std::process::id()
+    ));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("g.yaml");
+    std::fs::write(&path, text(&lines)).unwrap();
+    let all = check_file(&path, &TestCatalog).unwrap_err();
+    assert_eq!(summary(&all), want, "\n{}", render_diagnostics(&all));
+    assert!(all.iter().all(|d| d.file == path), "{all:?}");
+    assert!(
+        all[0]
+            .help
+            .as_deref()
+            .unwrap()
+            .starts_with("did you mean `rate_hz`?"),
+        "{}",
+        all[0]
+    );
+    let rendered = render_diagnostics(&all);
+    assert!(
+        rendered.contains(&format!(
+            "{}:3:34: error: unknown field `rate`\n",
+            path.display()
+        )),
+        "{rendered}"
+    );
+    // The strict loader alone stops at its own error.
+    let strict = dexflow_runtime::graph::load_file(&path).unwrap_err();
+    assert_eq!(
+        summary(&strict),
+        want[..1],
+        "{}",
+        render_diagnostics(&strict)
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+
+    // The same from memory, and through `check` on the partial graph.
+    assert_eq!(summary(&all_errors(&lines)), want);
+    let partial = load_str_partial(Path::new("g.yaml"), &text(&lines)).unwrap();
+    assert!(!partial.is_complete());
+    assert_eq!(summary(partial.diagnostics()), want[..1]);
+    let from_partial = check(&partial, &TestCatalog).unwrap_err();
+    assert_eq!(summary(&from_partial), want);
+}
+
+#[test]
+fn errors_of_a_node_do_not_hide_those_of_others() {
+    // Several loader errors, each in its own node, between checker errors.
+    expect_all(
+        &[
+            "graph: g",
+            "nodes:",
+            "  a: { operator: source.counter, rate_hz: fast }",
+            "  b: { operator: source.counter, rate_hz: 0 }",
+            "  c: { operator: source.counter, rate_hz: 1, on_miss: sometimes }",
+            "  d: { operator: sink.log, inputs: { value: b/count, extra: b/cnt } }",
+            "  e: { operator: source.counter, rate_hz: 1, rt: { prio: 3 } }",
+        ],
+        &[
+            (3, 43, "wrong type for `nodes.a.rate_hz`: string \"fast\""),
+            (
+                4,
+                43,
+                "impossible rate_hz 0 for node `b`: rate_hz must be in [0.001, 10000]",
+            ),
+            (5, 55, "unknown value `sometimes` for `nodes.c.on_miss`"),
+            (6, 61, "node `b` has no output `cnt`"),
+            (7, 52, "unknown field `prio`"),
+        ],
+    );
+}
+
+#[test]
+fn references_to_nodes_that_failed_to_load_add_no_errors() {
+    // `a` fails to load in four ways; every kind of edge check against it is skipped: unknown
+    // node, unknown output, type, deadline against its rate, and required inputs stay connected.
+    let lines = [
+        "graph: g",
+        "nodes:",
+        "  a: { operator: source.counter, rate_hz: 1, colour: red }",
+        "  b: 5",
+        "  c: { operator: transform.scale, inputs: { x: { from: a/count, bogus: 1 } }, config: { factor: 1 } }",
+        "  s: { operator: transform.scale, inputs: { x: a/count }, config: { factor: .inf } }",
+        "  l: { operator: sink.log, inputs: { value: a/nope, extra: { from: b/x, deadline_ms: 1 } } }",
+        "  m: { operator: merge.add, inputs: { a: c/y, b: s/y } }",
+    ];
+    let all = expect_all(
+        &lines,
+        &[
+            (3, 46, "unknown field `colour`"),
+            (4, 6, "wrong type for `nodes.b`: integer `5`"),
+            (5, 65, "unknown field `bogus`"),
+            (
+                6,
+                77,
+                "`.inf` cannot be stored here: JSON values have no infinity or NaN",
+            ),
+        ],
+    );
+    // Only the loader's errors: nothing was added by the checker.
+    let loader = load_str_partial(Path::new("g.yaml"), &text(&lines)).unwrap();
+    assert_eq!(loader.diagnostics(), all.as_slice());
+    assert_eq!(
+        loader.unloaded_nodes().iter().collect::<Vec<_>>(),
+        ["a", "b", "c", "s"]
+    );
+
+    // Once `a` loads, the edges from it are checked again.
+    let mut fixed = lines;
+    fixed[2] = "  a: { operator: source.counter, rate_hz: 1 }";
+    expect_all(
+        &fixed,
+        &[
+            (4, 6, "wrong type for `nodes.b`: integer `5`"),
+            (5, 65, "unknown field `bogus`"),
+            (
+                6,
+                77,
+                "`.inf` cannot be stored here: JSON values have no infinity or NaN",
+            ),
+            (7, 45, "node `a` has no output `nope`"),
+        ],
+    );
+
+    // A node that truly does not exist is still reported, with the unloaded ones among the
+    // suggestions.
+    let all = expect_all(
+        &[
+            "graph: g",
+            "nodes:",
+            "  cam: { operator: source.counter, rate_hz: 1, colour: red }",
+            "  l: { operator: sink.log, inputs: { value: cma/count } }",
+        ],
+        &[
+            (3, 48, "unknown field `colour`"),
+            (4, 45, "input `value` of `l` comes from unknown node `cma`"),
+        ],
+    );
+    assert_eq!(
+        all[1].help.as_deref(),
+        Some("did you mean `cam`? nodes of this graph: `cam`, `l`")
+    );
+}
+
+#[test]
+fn node_checks_run_without_a_graph_name() {
+    expect_all(
+        &[
+            "nodes:",
+            "  a: { operator: source.countr, rate_hz: 1 }",
+            "  l: { operator: sink.log, inputs: { value: a/count, extra: x/pose } }",
+        ],
+        &[
+            (1, 1, "missing field `graph`"),
+            (2, 18, "unknown operator kind `source.countr`"),
+            (3, 61, "input `extra` of `l` comes from unknown node `x`"),
+        ],
+    );
+    // A name that failed to load is not also an invalid name.
+    expect_all(
+        &[
+            "graph: [g]",
+            "nodes:",
+            "  _a: { operator: source.counter, rate_hz: 1, rate: 2 }",
+        ],
+        &[
+            (1, 8, "wrong type for `graph`: sequence"),
+            (3, 3, "invalid node id `_a`"),
+            (3, 47, "unknown field `rate`"),
+        ],
+    );
+    // A file without nodes is one error, not more.
+    expect_all(&["graph: g"], &[(1, 1, "missing field `nodes`")]);
+    expect_all(
+        &["graph: g", "nodes: [a, b]"],
+        &[(2, 8, "wrong type for `nodes`: sequence")],
+    );
+}
+
+#[test]
+fn hosts_that_failed_to_load_still_place_nodes() {
+    expect_all(
+        &[
+            "graph: g",
+            "hosts: { nuc: { cpus: 4 }, arm: {} }",
+            "nodes:",
+            "  c: { operator: source.counter, rate_hz: 1, host: nuc }",
+            "  d: { operator: source.counter, rate_hz: 1, host: amr }",
+        ],
+        &[
+            (2, 17, "unknown field `cpus`"),
+            (5, 52, "unknown host `amr`"),
+        ],
+    );
+    // `hosts:` unusable as a whole: placement is not checked.
+    expect_all(
+        &[
+            "graph: g",
+            "hosts: nuc",
+            "nodes:",
+            "  c: { operator: source.counter, rate_hz: 1, host: nuc }",
+            "  d: { operator: source.countr, rate_hz: 1 }",
+        ],
+        &[
+            (2, 8, "wrong type for `hosts`: string \"nuc\""),
+            (5, 18, "unknown operator kind `source.countr`"),
+        ],
+    );
+}
+
+#[test]
+fn loader_errors_alone_still_fail_the_check() {
+    // Every node loads and checks, but the YAML repeats a key: no checked graph.
+    let all = expect_all(
+        &[
+            "graph: g",
+            "nodes:",
+            "  c: { operator: source.counter, rate_hz: 1 }",
+            "  c: { operator: source.counter, rate_hz: 2 }",
+        ],
+        &[(4, 3, "duplicate node id `c` (first defined at 3:3)")],
+    );
+    assert_eq!(
+        all[0].help.as_deref(),
+        Some("each node id may appear once: rename or remove one")
+    );
+    // A YAML syntax error leaves nothing to check.
+    let all = all_errors(&["graph: g", "nodes: { c: [ }"]);
+    assert_eq!(all.len(), 1, "{}", render_diagnostics(&all));
+    assert!(all[0].message.starts_with("invalid YAML"), "{}", all[0]);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -870,9 +1212,24 @@ fn mutate(rng: &mut Rng, text: &[u8], seeds: &[Vec<u8>]) -> Vec<u8> {
     t
 }
 
+/// Loads and checks in one run, as `dexflow check` does. Also requires that the run keeps every
+/// error of the strict loader, and that it equals the strict load followed by the check when the
+/// text loads.
 fn load_and_check(text: &str) -> Result<(), Vec<Diagnostic>> {
-    let loaded = load_str(Path::new("fuzz.yaml"), text)?;
-    check(&loaded, &TestCatalog).map(drop)
+    let file = Path::new("fuzz.yaml");
+    let all = check_str(file, text, &TestCatalog).map(drop);
+    match load_str(file, text) {
+        Ok(loaded) => assert_eq!(check(&loaded, &TestCatalog).map(drop), all, "for:\n{text}"),
+        Err(strict) => {
+            let Err(all) = &all else {
+                panic!("passed the check with loader errors:\n{text}")
+            };
+            for d in &strict {
+                assert!(all.contains(d), "lost {d}\nfor:\n{text}");
+            }
+        }
+    }
+    all
 }
 
 #[test]

@@ -4,7 +4,10 @@
 use std::path::{Path, PathBuf};
 
 use dexflow_runtime::catalog::PathSegment::{self, Index, Key};
-use dexflow_runtime::graph::{Diagnostic, MAX_FILE_BYTES, MissPolicy, load_file, load_str};
+use dexflow_runtime::graph::{
+    Diagnostic, MAX_FILE_BYTES, MissPolicy, load_file, load_file_partial, load_str,
+    load_str_partial,
+};
 
 fn text(lines: &[&str]) -> String {
     let mut s = lines.join("\n");
@@ -161,7 +164,7 @@ fn wrong_type_at_the_value() {
     );
     assert_eq!(
         d.help.as_deref(),
-        Some("expected a number of steps per second, above 0 and at most 10000")
+        Some("expected a number of steps per second in [0.001, 10000]")
     );
 }
 
@@ -490,4 +493,97 @@ fn crlf_and_multibyte_text_count_lines_and_characters() {
     )
     .unwrap_err();
     assert_eq!((d[0].line, d[0].col), (3, 20), "{}", d[0]);
+}
+
+#[test]
+fn partial_load_keeps_every_part_that_loads() {
+    let lines = [
+        "graph: g",
+        "description: [x]",
+        "hosts: { nuc: {}, arm: { cpus: 2 } }",
+        "record: { path: a, limit: .inf }",
+        "nodes:",
+        "  a: { operator: k, rate_hz: 5 }",
+        "  b: { operator: k, rate: 5 }",
+        "  c: 7",
+        "  d: { inputs: { x: { from: a/y, trigger: maybe } } }",
+        "  e: { operator: k, config: { f: .nan } }",
+        "  f: { operator: k, inputs: { x: a/y } }",
+        "unknown: 1",
+    ];
+    let all = errors(&lines);
+    let g = load_str_partial(Path::new("g.yaml"), &text(&lines)).unwrap();
+    // The same diagnostics as the strict loader, in the same order (by position).
+    assert_eq!(g.diagnostics(), all.as_slice());
+    assert!(!g.is_complete());
+    let at: Vec<(usize, usize)> = all.iter().map(|d| (d.line, d.col)).collect();
+    assert_eq!(
+        at,
+        [
+            (2, 14),
+            (3, 26),
+            (4, 27),
+            (7, 21),
+            (8, 6),
+            (9, 43),
+            (10, 34),
+            (12, 1)
+        ],
+        "{}",
+        render(&all)
+    );
+
+    assert_eq!(g.spec.graph, "g");
+    assert!(!g.field_failed("graph"));
+    assert!(g.field_failed("description"));
+    assert_eq!(g.spec.description, None);
+    assert!(g.field_failed("record"));
+    assert_eq!(g.spec.record, None);
+    assert!(!g.field_failed("hosts"));
+    assert_eq!(g.spec.hosts.keys().collect::<Vec<_>>(), ["nuc"]);
+    assert_eq!(g.unloaded_hosts().iter().collect::<Vec<_>>(), ["arm"]);
+    assert!(!g.field_failed("nodes"));
+    assert!(!g.field_failed("unknown"));
+    assert_eq!(g.spec.nodes.keys().collect::<Vec<_>>(), ["a", "f"]);
+    assert_eq!(g.spec.nodes["f"].inputs["x"].from, "a/y");
+    assert_eq!(
+        g.unloaded_nodes().iter().collect::<Vec<_>>(),
+        ["b", "c", "d", "e"]
+    );
+    // Positions still come from the whole text, loaded or not.
+    assert_eq!(g.position(&[k("nodes"), k("b"), k("rate")]), (7, 27));
+}
+
+#[test]
+fn partial_load_of_missing_top_level_fields() {
+    let g = load_str_partial(Path::new("g.yaml"), "description: d\n").unwrap();
+    let messages: Vec<&str> = g.diagnostics().iter().map(|d| d.message.as_str()).collect();
+    assert_eq!(messages, ["missing field `graph`", "missing field `nodes`"]);
+    assert!(g.field_failed("graph") && g.field_failed("nodes"));
+    assert_eq!(g.spec.graph, "");
+    assert!(g.spec.nodes.is_empty());
+    assert_eq!(g.spec.description.as_deref(), Some("d"));
+
+    let g = load_str_partial(Path::new("g.yaml"), "graph: g\nnodes: 3\nhosts: [a]\n").unwrap();
+    assert!(g.field_failed("nodes") && g.field_failed("hosts"));
+    assert!(!g.field_failed("graph"));
+    assert_eq!(g.diagnostics().len(), 2, "{}", render(g.diagnostics()));
+}
+
+#[test]
+fn partial_load_fails_only_without_a_document() {
+    for text in ["", "- a\n", "graph: g\nnodes: { a: [1, 2 }\n"] {
+        let partial = load_str_partial(Path::new("g.yaml"), text).unwrap_err();
+        assert_eq!(partial, load_str(Path::new("g.yaml"), text).unwrap_err());
+    }
+    let big = format!("graph: g\nnodes: {{}}\n#{}\n", "x".repeat(MAX_FILE_BYTES));
+    assert!(load_str_partial(Path::new("g.yaml"), &big).is_err());
+    assert!(load_file_partial(Path::new("/nonexistent/dexflow/graph.yaml")).is_err());
+
+    // A complete graph loads the same either way.
+    let strict = load_file(&fixture("valid_pipeline.yaml")).unwrap();
+    let partial = load_file_partial(&fixture("valid_pipeline.yaml")).unwrap();
+    assert!(partial.is_complete());
+    assert!(partial.diagnostics().is_empty() && partial.unloaded_nodes().is_empty());
+    assert_eq!(partial.spec, strict.spec);
 }

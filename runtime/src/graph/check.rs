@@ -1,15 +1,23 @@
 //! Semantic checks of a loaded graph against the operator catalog: names, operators and their
 //! configs, ports and edges, message types, trigger cycles, rates and deadlines, RT settings and
 //! hosts. Every error is reported, each at the position it concerns.
+//!
+//! The checks run on partial graphs too (see [`load_str_partial`]), so that one run reports the
+//! loader's errors and the checker's together. A node that failed to load counts as existing
+//! but undescribed: edges that touch it are not checked for ports, types or timing.
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::path::{Path, PathBuf};
 
 use super::diagnostic::{Diagnostic, backticked, closest, sort_diagnostics};
-use super::load::{LoadedGraph, load_file, path_text};
+use super::load::{LoadedGraph, load_file_partial, load_str_partial, path_text};
 use super::spec::{GraphFile, InputSpec, NodeSpec};
 use crate::catalog::{Catalog, ConfigError, OperatorDescription, PathSegment, describe_external};
 
+/// Lowest `rate_hz` accepted: a period of at most 1000 s. The scheduler
+/// ([`Periodic::from_rate`](crate::clock::Periodic::from_rate)) would take slower rates down to
+/// 2^-32 Hz, but a period that long is a mistake in a graph file, not a plan.
+pub const MIN_RATE_HZ: f64 = 0.001;
 /// Highest `rate_hz` accepted.
 pub const MAX_RATE_HZ: f64 = 10_000.0;
 /// Largest input `queue` accepted.
@@ -40,12 +48,42 @@ pub struct CheckedNode {
 /// The host of a graph without a `hosts:` section.
 pub const LOCAL_HOST: &str = "local";
 
-/// [`load_file`] followed by [`check`].
+/// Loads and checks a graph file, reporting every error of both at once, sorted by position:
+/// [`load_file_partial`] followed by [`check`]. This is `dexflow check FILE`.
 pub fn check_file(path: &Path, catalog: &dyn Catalog) -> Result<CheckedGraph, Vec<Diagnostic>> {
-    check(&load_file(path)?, catalog)
+    check(&load_file_partial(path)?, catalog)
 }
 
-/// Checks a loaded graph; every problem found is returned, sorted by position.
+/// Like [`check_file`], for a graph held in memory: [`load_str_partial`] followed by [`check`].
+///
+/// ```
+/// use dexflow_runtime::catalog::{Catalog, ConfigError, OperatorDescription};
+/// use dexflow_runtime::graph::check_str;
+///
+/// struct Tick;
+/// impl Catalog for Tick {
+///     fn kinds(&self) -> Vec<&'static str> { vec!["tick"] }
+///     fn describe(&self, kind: &str, _: &serde_json::Value) -> Option<Result<OperatorDescription, ConfigError>> {
+///         (kind == "tick").then(|| Ok(OperatorDescription::default()))
+///     }
+///     fn config_schema(&self, _: &str) -> Option<serde_json::Value> { None }
+/// }
+///
+/// let text = "graph: g\nnodes:\n  a: { operator: tick, rate: 5 }\n  b: { operator: tock, rate_hz: 5 }\n";
+/// let errors = check_str("g.yaml".as_ref(), text, &Tick).unwrap_err();
+/// let messages: Vec<_> = errors.iter().map(|d| d.message.as_str()).collect();
+/// assert_eq!(messages, ["unknown field `rate`", "unknown operator kind `tock`"]);
+/// ```
+pub fn check_str(
+    file: &Path,
+    text: &str,
+    catalog: &dyn Catalog,
+) -> Result<CheckedGraph, Vec<Diagnostic>> {
+    check(&load_str_partial(file, text)?, catalog)
+}
+
+/// Checks a loaded graph. Every problem is returned, sorted by position: those the loader found
+/// ([`LoadedGraph::diagnostics`], for a partial graph) and those of the checks.
 ///
 /// ```
 /// use dexflow_runtime::catalog::{Catalog, ConfigError, OperatorDescription, PortInfo};
@@ -68,11 +106,11 @@ pub fn check_file(path: &Path, catalog: &dyn Catalog) -> Result<CheckedGraph, Ve
 pub fn check(graph: &LoadedGraph, catalog: &dyn Catalog) -> Result<CheckedGraph, Vec<Diagnostic>> {
     let mut c = Checker {
         graph,
-        diags: Vec::new(),
+        diags: graph.diagnostics().to_vec(),
     };
     let spec = &graph.spec;
 
-    if !valid_name(&spec.graph) {
+    if !graph.field_failed("graph") && !valid_name(&spec.graph) {
         c.error(
             c.at(&[key("graph")]),
             format!("invalid graph name `{}`", spec.graph),
@@ -82,7 +120,7 @@ pub fn check(graph: &LoadedGraph, catalog: &dyn Catalog) -> Result<CheckedGraph,
     let hosts = c.hosts();
     let mut described: BTreeMap<&str, OperatorDescription> = BTreeMap::new();
     let mut exes: BTreeMap<&str, PathBuf> = BTreeMap::new();
-    for (id, node) in &spec.nodes {
+    for id in c.node_ids() {
         if !valid_name(id) {
             c.error(
                 c.key_at(&node_path(id, &[])),
@@ -90,6 +128,8 @@ pub fn check(graph: &LoadedGraph, catalog: &dyn Catalog) -> Result<CheckedGraph,
                 NAME_HELP,
             );
         }
+    }
+    for (id, node) in &spec.nodes {
         c.timing(id, node);
         if let Some((description, exe)) = c.operator(id, node, catalog) {
             described.insert(id, description);
@@ -101,6 +141,8 @@ pub fn check(graph: &LoadedGraph, catalog: &dyn Catalog) -> Result<CheckedGraph,
     c.edges(&described);
     c.cycles();
 
+    // A partial graph always comes with the loader's diagnostics of what is missing.
+    debug_assert!(!c.diags.is_empty() || graph.is_complete());
     if !c.diags.is_empty() {
         sort_diagnostics(&mut c.diags);
         return Err(c.diags);
@@ -148,6 +190,17 @@ fn node_path(id: &str, rest: &[&str]) -> Vec<PathSegment> {
     p
 }
 
+/// A number as Rust prints it (`0.5`, `inf`, `NaN`), in exponent form when that would be very
+/// long (`1e-300`, not 300 zeros).
+fn number(v: f64) -> String {
+    let plain = v.to_string();
+    if plain.len() > 24 {
+        format!("{v:e}")
+    } else {
+        plain
+    }
+}
+
 /// `16.667` for 1000/60: short, without trailing zeros.
 fn ms(v: f64) -> String {
     let s = format!("{v:.3}");
@@ -174,10 +227,36 @@ impl<'g> Checker<'g> {
             .push(self.graph.diagnostic(at, message).with_help(help));
     }
 
-    /// Resolves each node's host; reports nodes placed on hosts that do not exist.
+    /// Every node id of the text, sorted: those that loaded and those that did not.
+    fn node_ids(&self) -> Vec<&'g str> {
+        let graph = self.graph;
+        let mut ids: Vec<&str> = graph
+            .spec
+            .nodes
+            .keys()
+            .chain(graph.unloaded_nodes())
+            .map(String::as_str)
+            .collect();
+        ids.sort_unstable();
+        ids
+    }
+
+    /// Resolves each node's host; reports nodes placed on hosts that do not exist. A host that
+    /// failed to load still counts as declared; when `hosts:` failed as a whole, placement is
+    /// not checked at all.
     fn hosts(&mut self) -> BTreeMap<&'g str, String> {
-        let spec = &self.graph.spec;
-        let declared: Vec<&str> = spec.hosts.keys().map(String::as_str).collect();
+        let graph = self.graph;
+        let spec = &graph.spec;
+        if graph.field_failed("hosts") {
+            return BTreeMap::new();
+        }
+        let mut declared: Vec<&str> = spec
+            .hosts
+            .keys()
+            .chain(graph.unloaded_hosts())
+            .map(String::as_str)
+            .collect();
+        declared.sort_unstable();
         let mut placed = BTreeMap::new();
         for (id, node) in &spec.nodes {
             let host_path = node_path(id, &["host"]);
@@ -221,13 +300,21 @@ impl<'g> Checker<'g> {
 
     /// Rates, deadlines, RT priority, ready timeout and queue sizes.
     fn timing(&mut self, id: &str, node: &NodeSpec) {
+        // Written so that NaN fails too.
         if let Some(r) = node.rate_hz
-            && !(r.is_finite() && r > 0.0 && r <= MAX_RATE_HZ)
+            && !(MIN_RATE_HZ..=MAX_RATE_HZ).contains(&r)
         {
             self.error(
                 self.at(&node_path(id, &["rate_hz"])),
-                format!("impossible rate_hz {r} for node `{id}`"),
-                format!("use a finite rate above 0 and at most {MAX_RATE_HZ} Hz"),
+                format!(
+                    "impossible rate_hz {} for node `{id}`: rate_hz must be in [{MIN_RATE_HZ}, {MAX_RATE_HZ}]",
+                    number(r)
+                ),
+                format!(
+                    "use steps per second from {MIN_RATE_HZ} (a period of {} s) to {MAX_RATE_HZ} (a period of {} ms)",
+                    1.0 / MIN_RATE_HZ,
+                    1000.0 / MAX_RATE_HZ
+                ),
             );
         }
         if let Some(d) = node.deadline_ms
@@ -235,7 +322,7 @@ impl<'g> Checker<'g> {
         {
             self.error(
                 self.at(&node_path(id, &["deadline_ms"])),
-                format!("impossible deadline_ms {d} for node `{id}`"),
+                format!("impossible deadline_ms {} for node `{id}`", number(d)),
                 "use a finite number of milliseconds above 0",
             );
         }
@@ -253,7 +340,7 @@ impl<'g> Checker<'g> {
         {
             self.error(
                 self.at(&node_path(id, &["ready_timeout_s"])),
-                format!("impossible ready_timeout_s {t} for node `{id}`"),
+                format!("impossible ready_timeout_s {} for node `{id}`", number(t)),
                 "use a finite number of seconds above 0",
             );
         }
@@ -263,7 +350,10 @@ impl<'g> Checker<'g> {
             {
                 self.error(
                     self.at(&node_path(id, &["inputs", name, "deadline_ms"])),
-                    format!("impossible deadline_ms {d} for input `{name}` of `{id}`"),
+                    format!(
+                        "impossible deadline_ms {} for input `{name}` of `{id}`",
+                        number(d)
+                    ),
                     "use a finite number of milliseconds above 0",
                 );
             }
@@ -496,7 +586,11 @@ impl<'g> Checker<'g> {
             return;
         };
         let Some(producer) = spec.nodes.get(src) else {
-            let ids: Vec<&str> = spec.nodes.keys().map(String::as_str).collect();
+            if self.graph.unloaded_nodes().contains(src) {
+                // The producer failed to load and has its own diagnostics: nothing to compare.
+                return;
+            }
+            let ids = self.node_ids();
             let guess = closest(src, ids.iter().copied())
                 .map(|c| format!("did you mean `{c}`? "))
                 .unwrap_or_default();
@@ -805,6 +899,16 @@ mod tests {
         assert_eq!(strongly_connected(&succ), vec![vec![0, 1, 2], vec![3]]);
         assert_eq!(shortest_cycle(0, &[0, 1, 2], &succ), Some(vec![0, 1, 2]));
         assert_eq!(shortest_cycle(3, &[3], &succ), Some(vec![3]));
+    }
+
+    #[test]
+    fn numbers_print_short() {
+        assert_eq!(number(1e-300), "1e-300");
+        assert_eq!(number(2.5e300), "2.5e300");
+        assert_eq!(number(0.001), "0.001");
+        assert_eq!(number(-1.0), "-1");
+        assert_eq!(number(f64::NAN), "NaN");
+        assert_eq!(number(f64::INFINITY), "inf");
     }
 
     #[test]

@@ -1,8 +1,15 @@
 //! Loading a graph file: YAML with positions, then the typed [`GraphFile`], reporting every error
 //! at once (each top-level field, each host, each node field and each input is deserialized on
 //! its own, so a mistake in one does not hide the others).
+//!
+//! Loading keeps going past errors: [`load_str_partial`] and [`load_file_partial`] return the
+//! loader's diagnostics together with a partial [`GraphFile`] of every node, host and top-level
+//! field that did load, so that the checker can report its own errors in the same run. A node
+//! with any error in it is left out of [`LoadedGraph::spec`] and listed in
+//! [`LoadedGraph::unloaded_nodes`] instead. [`load_str`] and [`load_file`] accept only a graph
+//! without any error.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::fmt;
 use std::io::Read;
 use std::path::{Path, PathBuf};
@@ -10,6 +17,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use serde::de::{self, DeserializeSeed, Visitor};
 
+use super::check::{MAX_QUEUE, MAX_RATE_HZ, MIN_RATE_HZ};
 use super::diagnostic::{Diagnostic, backticked, sort_diagnostics};
 use super::spec::{GraphFile, HostSpec, InputSpec, NodeSpec};
 use super::yaml::{self, Document, Entry, Node, Pos, Resolved, Value};
@@ -18,17 +26,35 @@ use crate::catalog::PathSegment;
 /// Largest graph file accepted (4 MiB).
 pub const MAX_FILE_BYTES: usize = 4 << 20;
 
-/// A graph file that parsed and deserialized: its text, the typed spec, and where every value
-/// of the text is (for the checker's diagnostics).
+/// A graph file read into a positioned YAML tree and deserialized: its text, the typed spec, and
+/// where every value of the text is (for the checker's diagnostics).
+///
+/// From [`load_str`] / [`load_file`] the graph is complete: [`LoadedGraph::diagnostics`] is
+/// empty. From [`load_str_partial`] / [`load_file_partial`] it may be partial: `spec` then holds
+/// only what loaded, and the diagnostics say what did not.
 #[derive(Debug, Clone)]
 pub struct LoadedGraph {
     /// The file, as named to the loader.
     pub file: PathBuf,
     /// The whole text.
     pub text: String,
-    /// The typed graph.
+    /// The typed graph. For a partial graph: the nodes and hosts that loaded, and each top-level
+    /// field that loaded (a field that did not holds its default; `graph` is then empty).
     pub spec: GraphFile,
     index: Document,
+    diagnostics: Vec<Diagnostic>,
+    unloaded: Unloaded,
+}
+
+/// What is in the text but not in a partial spec.
+#[derive(Debug, Clone, Default)]
+struct Unloaded {
+    /// Top-level fields that are required and missing, or present and failed to load.
+    fields: BTreeSet<String>,
+    /// Node ids whose node failed to load.
+    nodes: BTreeSet<String>,
+    /// Host names whose host failed to load.
+    hosts: BTreeSet<String>,
 }
 
 impl LoadedGraph {
@@ -62,13 +88,58 @@ impl LoadedGraph {
     pub fn diagnostic(&self, at: (usize, usize), message: impl Into<String>) -> Diagnostic {
         Diagnostic::new(&self.file, at, message)
     }
+
+    /// Every error found while loading, sorted by position; empty when the graph is complete.
+    pub fn diagnostics(&self) -> &[Diagnostic] {
+        &self.diagnostics
+    }
+
+    /// Whether the graph loaded without any error (then `spec` is the whole file).
+    pub fn is_complete(&self) -> bool {
+        self.diagnostics.is_empty()
+    }
+
+    /// Ids of the nodes that are in the text but failed to load, so are not in `spec.nodes`.
+    ///
+    /// ```
+    /// use dexflow_runtime::graph::load_str_partial;
+    ///
+    /// let g = load_str_partial("g.yaml".as_ref(), "graph: g\nnodes:\n  a: { operator: x, rate: 5 }\n  b: { operator: x }\n").unwrap();
+    /// assert_eq!(g.unloaded_nodes().iter().collect::<Vec<_>>(), ["a"]);
+    /// assert!(g.spec.nodes.contains_key("b"));
+    /// assert_eq!(g.diagnostics()[0].message, "unknown field `rate`");
+    /// ```
+    pub fn unloaded_nodes(&self) -> &BTreeSet<String> {
+        &self.unloaded.nodes
+    }
+
+    /// Names of the hosts that are in the text but failed to load, so are not in `spec.hosts`.
+    pub fn unloaded_hosts(&self) -> &BTreeSet<String> {
+        &self.unloaded.hosts
+    }
+
+    /// Whether top-level field `name` (`graph`, `hosts`, `nodes`, ...) is required and missing,
+    /// or present and failed to load as a whole; `spec` then holds its default.
+    pub fn field_failed(&self, name: &str) -> bool {
+        self.unloaded.fields.contains(name)
+    }
 }
 
-/// Reads and loads a graph file.
+/// Reads and loads a graph file that must be free of errors: every error found is returned
+/// otherwise. See [`load_file_partial`] to go on checking past loading errors.
 ///
 /// Files larger than [`MAX_FILE_BYTES`] and files that are not UTF-8 are refused with a
 /// diagnostic.
 pub fn load_file(path: &Path) -> Result<LoadedGraph, Vec<Diagnostic>> {
+    complete(load_file_partial(path)?)
+}
+
+/// Reads and loads a graph file, keeping what loaded when parts of it do not (see
+/// [`load_str_partial`]).
+///
+/// `Err` only when there is nothing to check: the file cannot be read, is larger than
+/// [`MAX_FILE_BYTES`], is not UTF-8, or is not a YAML map.
+pub fn load_file_partial(path: &Path) -> Result<LoadedGraph, Vec<Diagnostic>> {
     let at_start =
         |message: String, help: &str| vec![Diagnostic::new(path, (1, 1), message).with_help(help)];
     let file = std::fs::File::open(path).map_err(|e| {
@@ -100,7 +171,15 @@ pub fn load_file(path: &Path) -> Result<LoadedGraph, Vec<Diagnostic>> {
                 .with_help("save the file as UTF-8"),
         ]
     })?;
-    load_str(path, &text)
+    load_str_partial(path, &text)
+}
+
+fn complete(graph: LoadedGraph) -> Result<LoadedGraph, Vec<Diagnostic>> {
+    if graph.is_complete() {
+        Ok(graph)
+    } else {
+        Err(graph.diagnostics)
+    }
 }
 
 fn too_large(path: &Path) -> Vec<Diagnostic> {
@@ -110,7 +189,8 @@ fn too_large(path: &Path) -> Vec<Diagnostic> {
     ]
 }
 
-/// Loads a graph from text; `file` names it in diagnostics and anchors relative `exe:` paths.
+/// Loads a graph from text that must be free of errors: every error found is returned otherwise.
+/// `file` names it in diagnostics and anchors relative `exe:` paths.
 ///
 /// ```
 /// use dexflow_runtime::graph::load_str;
@@ -119,6 +199,27 @@ fn too_large(path: &Path) -> Vec<Diagnostic> {
 /// assert_eq!(errors[0].to_string().lines().next().unwrap(), "g.yaml:3:21: error: unknown field `rate`");
 /// ```
 pub fn load_str(file: &Path, text: &str) -> Result<LoadedGraph, Vec<Diagnostic>> {
+    complete(load_str_partial(file, text)?)
+}
+
+/// Loads a graph from text, keeping every node, host and top-level field that loads when others
+/// do not: the result holds the loader's diagnostics ([`LoadedGraph::diagnostics`]) and a partial
+/// spec, ready for [`check`](super::check::check) to add its own diagnostics.
+///
+/// `Err` only when there is nothing to check: the text is larger than [`MAX_FILE_BYTES`], is not
+/// valid YAML, or its top level is not a map.
+///
+/// ```
+/// use dexflow_runtime::graph::load_str_partial;
+///
+/// let g = load_str_partial("g.yaml".as_ref(), "nodes:\n  a: { operator: x, rate_hz: 5 }\n").unwrap();
+/// assert_eq!(g.diagnostics()[0].message, "missing field `graph`");
+/// assert!(g.field_failed("graph"));
+/// assert_eq!(g.spec.nodes["a"].rate_hz, Some(5.0));
+///
+/// assert!(load_str_partial("g.yaml".as_ref(), "nodes: [\n").is_err());
+/// ```
+pub fn load_str_partial(file: &Path, text: &str) -> Result<LoadedGraph, Vec<Diagnostic>> {
     if text.len() > MAX_FILE_BYTES {
         return Err(too_large(file));
     }
@@ -132,24 +233,26 @@ pub fn load_str(file: &Path, text: &str) -> Result<LoadedGraph, Vec<Diagnostic>>
         sort_diagnostics(&mut diags);
         return Err(diags);
     };
-    let mut loader = Loader { file, diags };
-    loader.graph_fields(&doc);
-    let mut diags = loader.diags;
-    if diags.is_empty() {
-        match deserialize::<GraphFile>(De::node(doc.root()), &[]) {
-            Ok(spec) => {
-                return Ok(LoadedGraph {
-                    file: file.to_path_buf(),
-                    text: text.to_owned(),
-                    spec,
-                    index: doc,
-                });
-            }
-            Err(e) => diags.push(e.into_diagnostic(file, &doc)),
-        }
-    }
+    let mut loader = Loader {
+        file,
+        diags,
+        unloaded: Unloaded::default(),
+    };
+    let spec = loader.graph_fields(&doc);
+    let Loader {
+        mut diags,
+        unloaded,
+        ..
+    } = loader;
     sort_diagnostics(&mut diags);
-    Err(diags)
+    Ok(LoadedGraph {
+        file: file.to_path_buf(),
+        text: text.to_owned(),
+        spec,
+        index: doc,
+        diagnostics: diags,
+        unloaded,
+    })
 }
 
 fn problem_diagnostic(file: &Path, p: yaml::Problem) -> Diagnostic {
@@ -183,6 +286,7 @@ fn problem_diagnostic(file: &Path, p: yaml::Problem) -> Diagnostic {
 struct Loader<'f> {
     file: &'f Path,
     diags: Vec<Diagnostic>,
+    unloaded: Unloaded,
 }
 
 fn key(k: &str) -> PathSegment {
@@ -221,43 +325,75 @@ impl Loader<'_> {
         );
     }
 
-    fn graph_fields(&mut self, doc: &Document) {
+    /// Loads each top-level field on its own and returns what loaded; records what did not.
+    fn graph_fields(&mut self, doc: &Document) -> GraphFile {
         let root = doc.root();
         let entries = root.as_map().unwrap_or_default();
         let fields = struct_fields::<GraphFile>();
+        // Spelled out field by field: a new field of `GraphFile` must be loaded here too.
+        let mut spec = GraphFile {
+            graph: String::new(),
+            description: None,
+            hosts: BTreeMap::new(),
+            record: None,
+            nodes: BTreeMap::new(),
+        };
         for e in entries {
             let path = [key(&e.key)];
             let de = De::node(&e.value);
-            match e.key.as_str() {
-                "graph" => drop(self.field::<String>(doc, de, &path)),
-                "description" => drop(self.field::<Option<String>>(doc, de, &path)),
+            let loaded = match e.key.as_str() {
+                "graph" => self.field(doc, de, &path).map(|g| spec.graph = g),
+                "description" => self.field(doc, de, &path).map(|d| spec.description = d),
                 "hosts" => match e.value.as_map() {
                     Some(hosts) => {
                         for h in hosts {
                             let path = [key("hosts"), key(&h.key)];
-                            drop(self.field::<HostSpec>(doc, De::node(&h.value), &path));
+                            match self.field::<HostSpec>(doc, De::node(&h.value), &path) {
+                                Some(host) => {
+                                    spec.hosts.insert(h.key.clone(), host);
+                                }
+                                None => {
+                                    self.unloaded.hosts.insert(h.key.clone());
+                                }
+                            }
                         }
+                        Some(())
                     }
-                    None => drop(self.field::<BTreeMap<String, HostSpec>>(doc, de, &path)),
+                    None => self.field(doc, de, &path).map(|h| spec.hosts = h),
                 },
                 "record" => {
-                    if self
-                        .field::<Option<serde_json::Value>>(doc, de, &path)
-                        .is_some()
-                    {
-                        self.non_finite(&e.value);
+                    let before = self.diags.len();
+                    match self.field::<Option<serde_json::Value>>(doc, de, &path) {
+                        Some(record) => {
+                            self.non_finite(&e.value);
+                            (self.diags.len() == before).then(|| spec.record = record)
+                        }
+                        None => None,
                     }
                 }
                 "nodes" => match e.value.as_map() {
                     Some(nodes) => {
                         for n in nodes {
-                            self.node(doc, n);
+                            match self.node(doc, n) {
+                                Some(node) => {
+                                    spec.nodes.insert(n.key.clone(), node);
+                                }
+                                None => {
+                                    self.unloaded.nodes.insert(n.key.clone());
+                                }
+                            }
                         }
+                        Some(())
                     }
-                    None => drop(self.field::<BTreeMap<String, NodeSpec>>(doc, de, &path)),
+                    None => self.field(doc, de, &path).map(|n| spec.nodes = n),
                 },
-                k if fields.contains(&k) => {}
-                _ => self.unknown_key(e, fields, "a graph file"),
+                _ => {
+                    self.unknown_key(e, fields, "a graph file");
+                    Some(())
+                }
+            };
+            if loaded.is_none() {
+                self.unloaded.fields.insert(e.key.clone());
             }
         }
         for required in ["graph", "nodes"] {
@@ -275,16 +411,19 @@ impl Loader<'_> {
                     )
                     .with_help(format!("add `{example}` at the top level")),
                 );
+                self.unloaded.fields.insert(required.to_owned());
             }
         }
+        spec
     }
 
-    fn node(&mut self, doc: &Document, node: &Entry) {
+    /// Reports every error of one node; the node when it has none.
+    fn node(&mut self, doc: &Document, node: &Entry) -> Option<NodeSpec> {
         let base = [key("nodes"), key(&node.key)];
         let Some(entries) = node.value.as_map() else {
-            drop(self.field::<NodeSpec>(doc, De::node(&node.value), &base));
-            return;
+            return self.field::<NodeSpec>(doc, De::node(&node.value), &base);
         };
+        let before = self.diags.len();
         let fields = struct_fields::<NodeSpec>();
         for (i, e) in entries.iter().enumerate() {
             if !fields.contains(&e.key.as_str()) {
@@ -311,6 +450,10 @@ impl Loader<'_> {
                 }
             }
         }
+        if self.diags.len() > before {
+            return None;
+        }
+        self.field::<NodeSpec>(doc, De::node(&node.value), &base)
     }
 
     fn non_finite(&mut self, node: &Node) {
@@ -488,7 +631,7 @@ fn expected(exp: &dyn de::Expected) -> String {
 }
 
 /// What a field accepts, where the type alone does not say it.
-fn field_help(path: &[PathSegment]) -> Option<&'static str> {
+fn field_help(path: &[PathSegment]) -> Option<String> {
     let names: Vec<&str> = path
         .iter()
         .filter_map(|s| match s {
@@ -496,20 +639,23 @@ fn field_help(path: &[PathSegment]) -> Option<&'static str> {
             PathSegment::Index(_) => None,
         })
         .collect();
-    match names.as_slice() {
-        ["nodes", _, "rt", "priority"] => {
-            Some("expected an integer from 1 to 99 (SCHED_FIFO priority)")
-        }
+    let help = match names.as_slice() {
         ["nodes", _, "rate_hz"] => {
-            Some("expected a number of steps per second, above 0 and at most 10000")
+            return Some(format!(
+                "expected a number of steps per second in [{MIN_RATE_HZ}, {MAX_RATE_HZ}]"
+            ));
         }
+        ["nodes", _, "inputs", _, "queue"] => {
+            return Some(format!("expected an integer from 1 to {MAX_QUEUE}"));
+        }
+        ["nodes", _, "rt", "priority"] => "expected an integer from 1 to 99 (SCHED_FIFO priority)",
         ["nodes", _, "deadline_ms"] | ["nodes", _, "inputs", _, "deadline_ms"] => {
-            Some("expected a positive number of milliseconds")
+            "expected a positive number of milliseconds"
         }
-        ["nodes", _, "inputs", _, "queue"] => Some("expected an integer from 1 to 1024"),
-        ["nodes", _, "ready_timeout_s"] => Some("expected a positive number of seconds"),
-        _ => None,
-    }
+        ["nodes", _, "ready_timeout_s"] => "expected a positive number of seconds",
+        _ => return None,
+    };
+    Some(help.to_owned())
 }
 
 struct LoadError {
@@ -532,9 +678,7 @@ impl LoadError {
             ErrorKind::Other => format!("`{name}`: {}", e.message),
         };
         let help = match e.kind {
-            ErrorKind::InvalidType | ErrorKind::InvalidValue => {
-                field_help(&self.path).map(str::to_owned).or(e.help)
-            }
+            ErrorKind::InvalidType | ErrorKind::InvalidValue => field_help(&self.path).or(e.help),
             _ => e.help,
         };
         Diagnostic::new(file, pos.pair(), message).with_optional_help(help)

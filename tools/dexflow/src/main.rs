@@ -144,11 +144,7 @@ fn parse_duration(s: &str) -> Result<Duration, String> {
 
 /// Loads and checks a graph file, printing every diagnostic.
 fn load_checked(file: &Path) -> Result<graph::CheckedGraph, usize> {
-    let loaded = graph::load_file(file).map_err(|d| {
-        eprint!("{}", graph::render_diagnostics(&d));
-        d.len()
-    })?;
-    graph::check::check(&loaded, &Builtins).map_err(|d| {
+    graph::check_file(file, &Builtins).map_err(|d| {
         eprint!("{}", graph::render_diagnostics(&d));
         d.len()
     })
