@@ -152,12 +152,24 @@ fn load_checked(file: &Path) -> Result<graph::CheckedGraph, usize> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    dexflow_runtime::node_main::quiet_iceoryx();
+    let inspects = matches!(
+        cli.command,
+        Cmd::Ps { .. }
+            | Cmd::Top { .. }
+            | Cmd::Stop { .. }
+            | Cmd::Topics { .. }
+            | Cmd::Echo { .. }
+            | Cmd::Hz { .. }
+    );
     let result = run(cli);
     // Inspection commands open an iceoryx2 node of their own; like the supervisor, leave the
-    // domain's node counter behind only if some other node still uses the domain.
-    dexflow_runtime::node_main::remove_domain_counter_if_unused(
-        &dexflow_runtime::node_main::iceoryx_config(),
-    );
+    // domain's node counter behind only if no other node still uses the domain.
+    if inspects {
+        dexflow_runtime::node_main::remove_domain_counter_if_unused(
+            &dexflow_runtime::node_main::iceoryx_config(),
+        );
+    }
     match result {
         Ok(code) => code,
         Err(e) => {
