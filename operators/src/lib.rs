@@ -44,12 +44,17 @@ macro_rules! builtin_operators {
 }
 
 builtin_operators!(
+    sources::dexcap_recording::DexcapRecording,
     diagnostics::BlobSource,
     diagnostics::BlobSink,
     diagnostics::PoseSource,
     diagnostics::PoseRelay,
     diagnostics::PoseSink,
     diagnostics::Fault,
+    transforms::resample::Resample,
+    transforms::pointcloud::PointCloudOp,
+    sources::rokoko::RokokoReceiver,
+    sources::sim_rig::SimRig,
 );
 
 /// The catalog of built-in operators.

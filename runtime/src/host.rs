@@ -491,7 +491,13 @@ where
         for ((dst, info), slot) in s.inputs.iter_mut().zip(&self.info).zip(&self.inputs) {
             *dst = info.stats;
             dst.received = slot.received.get();
-            dst.dropped = slot.dropped.get();
+            // A latest-value input wants only the newest sample: what its small buffer overwrote
+            // was superseded, not lost. For a queued input every gap is a real drop.
+            if slot.mode == InputMode::Queued {
+                dst.dropped = slot.dropped.get();
+            } else {
+                dst.superseded += slot.dropped.get();
+            }
             dst.latency = LatencyFigures::of(&slot.latency.borrow());
         }
         s.reject_count = self.rejects.len().min(MAX_REPORTED_REJECTS) as u32;

@@ -61,8 +61,9 @@ pub struct InputStats {
     pub received: u64,
     /// Samples replaced by a newer one before a step read them (latest-value inputs).
     pub superseded: u64,
-    /// Samples published but lost before this input received them (a full queue overflowed),
-    /// counted from gaps in sequence numbers.
+    /// Samples published but lost before this queued input received them (its queue
+    /// overflowed), counted from gaps in sequence numbers. Latest-value inputs count such gaps
+    /// as superseded.
     pub dropped: u64,
     /// Times the input's deadline passed without data.
     pub misses: u64,

@@ -1,1 +1,5 @@
 //! Operators that bring data into a graph: simulated sensors, live devices, recordings.
+
+pub mod dexcap_recording;
+pub mod rokoko;
+pub mod sim_rig;

@@ -153,16 +153,15 @@ pub fn cloud_into(
         .map(|(n, d)| (rot.transpose() * n, n.dot(trans) + d));
     let (rx, ry) = rays;
     valid.clear();
-    for v in 0..ht {
-        let y = ry[v];
+    for (v, &y) in ry.iter().enumerate().take(ht) {
         let row = v * w;
-        for u in 0..w {
+        for (u, &x) in rx.iter().enumerate().take(w) {
             let d = depth_at(bytes, depth_off, row + u);
             if d == 0 || d > params.max_depth_units {
                 continue;
             }
             let z = f32::from(d) * scale;
-            let p = Vec3A::new(rx[u] * z, y * z, z);
+            let p = Vec3A::new(x * z, y * z, z);
             if let Some((n, c)) = plane
                 && n.dot(p) + c < 0.0
             {

@@ -297,6 +297,7 @@ fn watch(
         RobotState,
         RobotCommand,
         ActionChunk,
+        StreamSkew,
         NodeStats
     );
     slice!(RgbdFrame, PointCloud, dexflow_operators::diagnostics::Blob);

@@ -1,0 +1,39 @@
+# The human side of DexCap, as deployed on the NUC: capture at 60 Hz (chest and wrist poses, two
+# 21-joint gloves, 1280x720 RGB-D with depth at 30 fps), resampled by timestamp onto the robot's
+# 20 Hz grid, and turned into 1000-point clouds in the world frame for the policy.
+#
+# This graph runs on the simulated rig, so it needs no hardware. For the real rig, replace `rig`
+# with `capture.rokoko_udp` (gloves) and the T265 / L515 drivers. To replay a DexCap recording,
+# use `capture.dexcap_recording` (see graphs/dexcap_replay_folder.yaml).
+#   dexflow run graphs/dexcap_capture.yaml --for 10s --summary
+graph: dexcap-capture
+hosts: { nuc: {} }
+nodes:
+  rig:
+    operator: capture.sim_rig
+    rate_hz: 60
+    config: { seed: 7, width: 1280, height: 720, depth_every: 2 }
+  down:
+    operator: transform.resample
+    rate_hz: 20
+    inputs:
+      chest: { from: rig/chest, deadline_ms: 100 }
+      left_wrist: rig/left_wrist
+      right_wrist: rig/right_wrist
+      left_hand: rig/left_hand
+      right_hand: rig/right_hand
+      rgbd: { from: rig/rgbd, deadline_ms: 100 }
+    config: { delay_ms: 20, max_gap_ms: 50, width: 1280, height: 720 }
+  cloud:
+    operator: transform.pointcloud
+    inputs:
+      rgbd: { from: down/rgbd, deadline_ms: 200 }
+      chest: { from: down/chest, trigger: false }
+    config:
+      points: 1000
+      max_depth_m: 1.0
+      # The simulated table, 0.55 m below the chest, in the world frame (the chest T265's pose at
+      # start, pitched 40 degrees down): normal (0, cos 40, sin 40).
+      table_plane: [0.0, 0.766044, 0.642788, 0.55]
+      width: 1280
+      height: 720
