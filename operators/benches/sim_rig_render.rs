@@ -53,7 +53,7 @@ fn run(frames: usize) {
         let t0 = Instant::now();
         let state = scene.state_at(t);
         state_us.push(t0.elapsed().as_secs_f64() * 1e6);
-        let with_depth = (k as f64 * step).floor() as usize % every == 0;
+        let with_depth = k.is_multiple_of(every);
         let t1 = Instant::now();
         renderer.render(
             &scene,
@@ -107,12 +107,13 @@ fn run(frames: usize) {
     }
 }
 
-/// Frames to render: `SIM_RIG_BENCH_FRAMES`, or one 8 s episode at 60 fps.
+/// Frames to render: `SIM_RIG_BENCH_FRAMES`, or one 8 s episode at 60 fps (four frames in an
+/// unoptimised build, which only checks that it runs).
 fn frames() -> usize {
     std::env::var("SIM_RIG_BENCH_FRAMES")
         .ok()
         .and_then(|v| v.parse().ok())
-        .unwrap_or(480)
+        .unwrap_or(if cfg!(debug_assertions) { 4 } else { 480 })
 }
 
 fn main() {
@@ -121,6 +122,5 @@ fn main() {
 
 #[test]
 fn sim_rig_render() {
-    // Unoptimised builds only check that it runs.
-    run(if cfg!(debug_assertions) { 4 } else { frames() });
+    run(frames());
 }

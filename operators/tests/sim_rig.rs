@@ -521,28 +521,43 @@ fn declares_its_ports_and_rejects_bad_config() {
     let small =
         dexflow_runtime::host::describe::<SimRig>(&json!({ "width": 64, "height": 48 })).unwrap();
     assert_eq!(small.outputs[5].max_slice_len, Some(64 * 48 * 5));
-    for (config, field) in [
+    for (config, at) in [
         (json!({ "colour": true }), ""),
-        (json!({ "width": 0 }), "width"),
-        (json!({ "depth_every": 0 }), "depth_every"),
-        (json!({ "cycle_s": 0.5 }), "cycle_s"),
-        (json!({ "noise": { "position_m": -1.0 } }), "noise"),
-        (json!({ "noise": { "positon_m": 0.001 } }), "noise"),
+        (json!({ "width": 0 }), ".width"),
+        (json!({ "depth_every": 0 }), ".depth_every"),
+        (json!({ "cycle_s": 0.5 }), ".cycle_s"),
+        (
+            json!({ "noise": { "position_m": -1.0 } }),
+            ".noise.position_m",
+        ),
+        (json!({ "noise": { "positon_m": 0.001 } }), ".noise"),
         (
             json!({ "object": { "size_m": [0.5, 0.1, 0.05] } }),
-            "object",
+            ".object.size_m[0]",
+        ),
+        (
+            json!({ "object": { "position_m": [0.0, 2.0] } }),
+            ".object.position_m[1]",
         ),
         (
             json!({ "intrinsics": { "fx": 0.0, "fy": 1.0, "cx": 0.0, "cy": 0.0 } }),
-            "intrinsics",
+            ".intrinsics.fx",
+        ),
+        (
+            json!({ "table": { "edges_m": [0.2, 0.3] } }),
+            ".table.edges_m[1]",
         ),
     ] {
         let e = dexflow_runtime::host::describe::<SimRig>(&config).unwrap_err();
-        let path: Vec<String> = e.path.iter().map(|s| format!("{s:?}")).collect();
-        assert!(
-            path.first().is_some_and(|p| p.contains(field)),
-            "{config}: {e:?}"
-        );
+        let path: String = e
+            .path
+            .iter()
+            .map(|s| match s {
+                dexflow_runtime::catalog::PathSegment::Key(k) => format!(".{k}"),
+                dexflow_runtime::catalog::PathSegment::Index(i) => format!("[{i}]"),
+            })
+            .collect();
+        assert!(path.starts_with(at), "{config}: {path} {}", e.message);
         assert!(!e.message.is_empty());
     }
 }
@@ -903,11 +918,11 @@ fn the_image_is_the_scene_the_streams_describe() {
     }
     // Pixels whose ray grazes a silhouette may go either way in single precision.
     assert!(
-        depth_off * 1000 <= pixels,
+        depth_off * 10_000 <= pixels,
         "{depth_off} of {pixels} depths differ by > 1 mm"
     );
     assert!(
-        surface_off * 1000 <= pixels,
+        surface_off * 10_000 <= pixels,
         "{surface_off} of {pixels} pixels show another surface"
     );
     for s in ["Nothing", "Table", "Object", "Skin"] {
@@ -1148,4 +1163,42 @@ fn a_step_allocates_nothing_of_its_own() {
     // adds nothing to that: at most one allocation per sample published (six per step).
     let per_step = ALLOCATIONS.with(Cell::get) as f64 / 10.0;
     assert!(per_step <= 6.0, "{per_step} allocations per step");
+}
+
+#[test]
+fn a_replacement_continues_the_script_where_it_was() {
+    let d = domain("swap");
+    let mut b = Bench::open(&d, "sr-swap", json!({ "width": 32, "height": 18 }));
+    let ts = ticks(5);
+    for &t in &ts {
+        b.tick(t);
+    }
+    let old = b.rig.operator();
+    let state = old.freeze();
+    assert_eq!((state.t0_ns, state.frames), (ts[0], 5));
+    let config = old.config().clone();
+    let mut fresh = SimRig::new(config, &mut PortDecl::new()).unwrap();
+    fresh.thaw(state);
+    let later = ts[4] + 1_000_000_000;
+    assert_eq!(fresh.script_time(later), old.script_time(later));
+    assert_eq!(fresh.freeze(), state);
+}
+
+#[test]
+fn any_image_size_renders() {
+    let d = domain("sizes");
+    for (w, h) in [(1, 1), (3, 2), (17, 5), (641, 359)] {
+        let mut b = Bench::open(
+            &d,
+            &format!("sr-size-{w}x{h}"),
+            json!({ "width": w, "height": h }),
+        );
+        for t in episode_ticks() {
+            b.tick(t);
+        }
+        for (hd, bytes) in &b.seen().frames {
+            assert_eq!((hd.width, hd.height), (w, h));
+            assert_eq!(bytes.len(), hd.color_len() + hd.depth_len());
+        }
+    }
 }

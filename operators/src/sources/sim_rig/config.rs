@@ -1,5 +1,6 @@
 //! The `config:` of a `capture.sim_rig` node, and its validation.
 
+use dexflow_runtime::catalog::PathSegment;
 use dexflow_runtime::operator::InitError;
 use dexflow_schemas::Intrinsics;
 use schemars::JsonSchema;
@@ -213,73 +214,135 @@ impl Default for SimRigConfig {
     }
 }
 
-fn in_range(field: &str, v: f64, lo: f64, hi: f64) -> Result<(), InitError> {
+/// A config error at `path` (keys, and indices given as numbers).
+fn error_at(path: &[&str], message: String) -> InitError {
+    let path = path
+        .iter()
+        .map(|k| match k.parse::<usize>() {
+            Ok(i) => PathSegment::Index(i),
+            Err(_) => PathSegment::Key((*k).to_owned()),
+        })
+        .collect();
+    InitError::Config { path, message }
+}
+
+/// `v` must be a finite number in `[lo, hi]`.
+fn in_range(path: &[&str], what: &str, v: f64, lo: f64, hi: f64) -> Result<(), InitError> {
     if v.is_finite() && v >= lo && v <= hi {
         Ok(())
     } else {
-        Err(InitError::config(
-            field,
-            format!("{v} is out of range: expected a number in [{lo}, {hi}]"),
+        Err(error_at(
+            path,
+            format!("{what} {v} is out of range: expected a number from {lo} to {hi}"),
         ))
     }
 }
 
 impl SimRigConfig {
     /// Checks every field, naming the first one out of range and what would be accepted.
+    ///
+    /// ```
+    /// use dexflow_operators::sources::sim_rig::SimRigConfig;
+    /// let mut c = SimRigConfig::default();
+    /// assert!(c.validate().is_ok());
+    /// c.object.size_m[1] = 0.5;
+    /// let e = c.validate().unwrap_err().to_string();
+    /// assert!(e.contains("config.object.size_m[1]"), "{e}");
+    /// ```
     pub fn validate(&self) -> Result<(), InitError> {
         for (field, v) in [("width", self.width), ("height", self.height)] {
             if v == 0 || v > MAX_SIDE {
-                return Err(InitError::config(
-                    field,
+                return Err(error_at(
+                    &[field],
                     format!("{v} is out of range: expected 1 to {MAX_SIDE} pixels"),
                 ));
             }
         }
         if self.depth_every == 0 {
-            return Err(InitError::config(
-                "depth_every",
-                "must be at least 1 (1: depth on every frame)",
+            return Err(error_at(
+                &["depth_every"],
+                "0 is out of range: expected 1 (depth on every frame) or more".into(),
             ));
         }
         if let Some(k) = &self.intrinsics {
             for (name, v) in [("fx", k.fx), ("fy", k.fy)] {
                 if !(v.is_finite() && v > 0.0) {
-                    return Err(InitError::config(
-                        "intrinsics",
-                        format!("{name} = {v}: focal lengths must be finite and > 0"),
+                    return Err(error_at(
+                        &["intrinsics", name],
+                        format!("focal length {v}: expected a finite number > 0"),
                     ));
                 }
             }
-            if !(k.cx.is_finite() && k.cy.is_finite()) {
-                return Err(InitError::config("intrinsics", "cx and cy must be finite"));
+            for (name, v) in [("cx", k.cx), ("cy", k.cy)] {
+                if !v.is_finite() {
+                    return Err(error_at(
+                        &["intrinsics", name],
+                        format!("principal point {v}: expected a finite number"),
+                    ));
+                }
             }
         }
-        in_range("cycle_s", self.cycle_s, 2.0, 3600.0)?;
-        in_range("noise", self.noise.position_m, 0.0, 0.01)?;
-        in_range("noise", self.noise.rotation_deg, 0.0, 2.0)?;
-        in_range("mount_pitch_deg", self.mount_pitch_deg, 20.0, 70.0)?;
-        in_range("max_depth_m", self.max_depth_m, 0.3, 60.0)?;
-        let [w, h, d] = self.object.size_m;
-        in_range("object", w, 0.03, 0.10)?;
-        in_range("object", h, 0.07, 0.25)?;
-        in_range("object", d, 0.03, 0.06)?;
-        in_range("object", self.object.lift_m, 0.0, 0.3)?;
+        in_range(&["cycle_s"], "episode length", self.cycle_s, 2.0, 3600.0)?;
+        let n = &self.noise;
+        in_range(
+            &["noise", "position_m"],
+            "position jitter",
+            n.position_m,
+            0.0,
+            0.01,
+        )?;
+        in_range(
+            &["noise", "rotation_deg"],
+            "rotation jitter",
+            n.rotation_deg,
+            0.0,
+            2.0,
+        )?;
+        in_range(
+            &["mount_pitch_deg"],
+            "pitch",
+            self.mount_pitch_deg,
+            20.0,
+            70.0,
+        )?;
+        in_range(&["max_depth_m"], "depth range", self.max_depth_m, 0.3, 60.0)?;
+        let o = &self.object;
+        let [w, h, d] = o.size_m;
+        in_range(&["object", "size_m", "0"], "object width", w, 0.03, 0.10)?;
+        in_range(&["object", "size_m", "1"], "object height", h, 0.07, 0.25)?;
+        in_range(&["object", "size_m", "2"], "object depth", d, 0.03, 0.06)?;
+        in_range(&["object", "lift_m"], "lift", o.lift_m, 0.0, 0.3)?;
         let t = &self.table;
-        in_range("table", t.below_chest_m, 0.3, 0.9)?;
-        in_range("table", t.width_m, 0.5, 3.0)?;
+        in_range(
+            &["table", "below_chest_m"],
+            "table height",
+            t.below_chest_m,
+            0.3,
+            0.9,
+        )?;
+        in_range(&["table", "width_m"], "table width", t.width_m, 0.5, 3.0)?;
         let [near, far] = t.edges_m;
-        in_range("table", near, 0.0, 1.0)?;
-        in_range("table", far, near + 0.4, 3.0)?;
-        let [ox, oz] = self.object.position_m;
-        // The hand must reach it and it must stand on the table, away from the edges.
-        in_range("object", ox, -0.05, 0.3)?;
-        in_range("object", oz, (near + 0.25).max(0.35), (far - 0.1).min(0.75))?;
-        if ox + 0.5 * w + 0.12 > 0.5 * t.width_m {
-            return Err(InitError::config(
-                "object",
-                "the object stands too close to the table's right edge for the hand to grasp it",
-            ));
-        }
+        in_range(&["table", "edges_m", "0"], "near edge", near, 0.0, 1.0)?;
+        in_range(&["table", "edges_m", "1"], "far edge", far, near + 0.4, 3.0)?;
+        // The object stands on the table, away from its edges, where the right hand reaches it
+        // and from where it rests.
+        let [ox, oz] = o.position_m;
+        let right = (0.5 * t.width_m - 0.5 * w - 0.12).min(0.25);
+        in_range(
+            &["object", "position_m", "0"],
+            "object position",
+            ox,
+            -0.1,
+            right,
+        )?;
+        let (front, back) = ((near + 0.25).max(0.45), (far - 0.1).min(0.75));
+        in_range(
+            &["object", "position_m", "1"],
+            "object distance",
+            oz,
+            front,
+            back,
+        )?;
         Ok(())
     }
 

@@ -67,9 +67,8 @@ impl Footprint {
             v_range: (f32::INFINITY, f32::NEG_INFINITY),
             everywhere: false,
         };
-        for i in 0..len {
-            let p = hull[i];
-            f.vertices[i] = p;
+        for (v, &p) in f.vertices.iter_mut().zip(&hull[..len]) {
+            *v = p;
             f.v_range = (f.v_range.0.min(p[1]), f.v_range.1.max(p[1]));
         }
         f

@@ -89,7 +89,7 @@ fn curl_until_touch(
         MAX_FLEX
     };
     let mut a = from;
-    for k in 0..3 {
+    for (k, &max) in max.iter().enumerate() {
         let base = a;
         let pose = |x: f64| {
             let mut t = base;
@@ -99,7 +99,7 @@ fn curl_until_touch(
             }
             t
         };
-        a = pose(first_touch(base.flex[k], max[k], |x| touches(&pose(x))));
+        a = pose(first_touch(base.flex[k], max, |x| touches(&pose(x))));
     }
     a
 }

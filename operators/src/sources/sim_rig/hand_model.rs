@@ -7,6 +7,11 @@
 //! frame turned so that its +X runs along the bone that leaves the joint (the tip joint keeps the
 //! distal bone's frame) and its +Y stays on the nail side. The left hand is the mirror image of
 //! the right one in positions; its frames remain right-handed.
+//!
+//! The thumb's proximal, medial and distal joints are its carpometacarpal, metacarpophalangeal
+//! and interphalangeal joints (Rokoko's naming); a finger's are its knuckle and the two finger
+//! joints. Sizes are those of an adult hand: middle finger 9.4 cm from knuckle to tip, palm 9.4
+//! by 8 cm.
 
 use dexflow_schemas::{HAND_JOINTS, Side};
 use glam::{DQuat, DVec3};
@@ -129,6 +134,11 @@ pub const BONE_RADII: [f64; 20] = {
 pub const PALM_CENTER: [f64; 3] = [0.047, -0.002, 0.004];
 /// Half extents of the palm box along the hand frame's axes, metres.
 pub const PALM_HALF_EXTENTS: [f64; 3] = [0.047, 0.0135, 0.040];
+
+/// Where joint `k` (0 proximal) of `finger` sits in the hand frame of an open, flat hand.
+pub fn rest_joint(side: Side, finger: usize, k: usize) -> DVec3 {
+    finger_chain(side, finger, &FingerAngles::default()).0[k]
+}
 
 /// +1 for a right hand, -1 for a left one: the sign of mirrored lateral quantities.
 pub fn mirror_sign(side: Side) -> f64 {
@@ -253,6 +263,15 @@ pub fn finger_chain(side: Side, finger: usize, a: &FingerAngles) -> ([DVec3; 4],
 }
 
 /// The 21 joints of a hand whose wrist frame is `wrist`, posed by `angles`.
+///
+/// ```
+/// use dexflow_operators::sources::sim_rig::Rigid;
+/// use dexflow_operators::sources::sim_rig::hand_model::{HandAngles, forward, joint_index};
+/// use dexflow_schemas::Side;
+/// let flat = forward(Side::Right, &Rigid::IDENTITY, &HandAngles::default());
+/// let tip = flat.positions[joint_index(2, 3)]; // the middle fingertip, straight along +X
+/// assert!(tip.x > 0.15 && tip.y.abs() < 1e-12);
+/// ```
 pub fn forward(side: Side, wrist: &Rigid, angles: &HandAngles) -> HandJointPoses {
     let mut out = HandJointPoses::default();
     out.positions[WRIST] = wrist.translation;

@@ -11,10 +11,19 @@
 //! is a pure function of the seed and the time since the first tick.
 //!
 //! Frames (see [`scene`]): every stream is in the world frame, the chest T265's pose at start
-//! (+x right, +y up, +z back, pitched down with the rig); the camera frame `camera` is the L515's
-//! optical frame (+x right, +y down, +z forward), the chest frame composed with
-//! [`CAMERA_IN_CHEST`]. A wrist pose is the hand frame of [`hand_model`] at the wrist joint
-//! (the glove T265's mounting offset is taken as calibrated out).
+//! (+x right, +y up, +z back, pitched down by `mount_pitch_deg` with the rig, so the first chest
+//! pose is the identity). The camera frame `camera` is the L515's optical frame (+x right, +y
+//! down, +z forward; OpenCV), the chest frame composed with [`CAMERA_IN_CHEST`], R = diag(1, -1,
+//! -1), t = (0, 0.076, 0) m. Pixel (u, v) looks along ((u - cx) / fx, (v - cy) / fy, 1); depth is
+//! z along the optical axis in millimetres, 0 for no return. The level table top is, in the
+//! world frame, the plane `n . p = -below_chest_m` with `n = (0, cos pitch, sin pitch)`. A wrist
+//! pose is the hand frame of [`hand_model`] at the glove's wrist joint (joint 0; the glove T265's
+//! mounting offset is taken as calibrated out).
+//!
+//! The scene state is computed in microseconds; the frame is rendered by [`Renderer`] without
+//! allocating, straight into the loaned shared-memory slice, in about 5 ms at 1280x720 on one
+//! core (`cargo bench -p dexflow-operators --bench sim_rig_render`). The grasp is solved and the
+//! buffers allocated once, in `start`.
 //!
 //! ```
 //! use dexflow_operators::sources::sim_rig::SimRig;
@@ -181,7 +190,9 @@ impl Operator for SimRig {
             ctx.send(&self.hands[i], &hand_message(side, hand, now))?;
         }
 
-        let with_depth = self.frames % u64::from(self.config.depth_every) == 0;
+        let with_depth = self
+            .frames
+            .is_multiple_of(u64::from(self.config.depth_every));
         let color_len = renderer.color_len();
         let len = color_len + if with_depth { renderer.depth_len() } else { 0 };
         let (width, height, intrinsics) = (self.config.width, self.config.height, self.intrinsics);

@@ -53,34 +53,15 @@ fn round_bits(x: f32) -> u32 {
 
 /// Writes depths (metres, infinite where nothing was hit) as little-endian u16 millimetres, 0
 /// beyond `max`.
-#[inline(never)]
 fn depth_to_mm(zbuf: &[f32], out: &mut [u8], max: f32) {
-    // Sixteen pixels at a time, in fixed-size arrays, so that it vectorises.
-    let mut zs = zbuf.chunks_exact(16);
-    let mut outs = out.chunks_exact_mut(32);
-    for (z, o) in (&mut zs).zip(&mut outs) {
-        let mut mm = [0u16; 16];
-        for i in 0..16 {
-            let v = round_bits(z[i] * 1000.0) as u16;
-            mm[i] = if z[i] <= max { v } else { 0 };
-        }
-        for i in 0..16 {
-            let b = mm[i].to_le_bytes();
-            o[2 * i] = b[0];
-            o[2 * i + 1] = b[1];
-        }
-    }
-    for (&z, o) in zs
-        .remainder()
-        .iter()
-        .zip(outs.into_remainder().chunks_exact_mut(2))
-    {
-        let v = if z <= max {
+    for (o, &z) in out.chunks_exact_mut(2).zip(zbuf) {
+        let mm = if z <= max {
             round_bits(z * 1000.0) as u16
         } else {
             0
         };
-        o.copy_from_slice(&v.to_le_bytes());
+        o[0] = mm as u8;
+        o[1] = (mm >> 8) as u8;
     }
 }
 
@@ -138,7 +119,7 @@ impl Shape {
 }
 
 /// Renders frames of one size. It owns the per-pixel ray directions (one x per column, one y
-/// per row), a depth buffer and a row of background, allocated once: rendering allocates nothing.
+/// per row), a depth buffer and two rows of scratch, allocated once: rendering allocates nothing.
 ///
 /// ```
 /// use dexflow_operators::sources::sim_rig::{Renderer, Scene, SimRigConfig};
@@ -160,6 +141,7 @@ pub struct Renderer {
     ray_y: Vec<f32>,
     zbuf: Vec<f32>,
     background: Vec<u8>,
+    row_rgb: Vec<u32>,
     intrinsics: [f32; 4],
     max_depth: f32,
     light: Vec3,
@@ -184,6 +166,7 @@ impl Renderer {
             ray_y,
             zbuf: vec![f32::INFINITY; w * h],
             background: BACKGROUND.repeat(w),
+            row_rgb: vec![0; w],
             intrinsics: [
                 intrinsics.fx as f32,
                 intrinsics.fy as f32,
@@ -270,7 +253,6 @@ impl Renderer {
     }
 
     /// Every pixel: the table top where the ray meets it within range, the background elsewhere.
-    #[inline(never)]
     fn draw_table(&mut self, scene: &Scene, camera_from_room: &Rigid, colour: &mut [u8]) {
         let t = &scene.table;
         let r = camera_from_room;
@@ -367,21 +349,23 @@ impl Renderer {
                 zs[k] = if hit { zt } else { f32::INFINITY };
             }
             let (light, flip) = (packed[1], packed[1] ^ packed[2]);
-            for ((x4, z4), out) in xs[edge..quad_end]
+            let rgb = &mut self.row_rgb[..quad_end - edge];
+            for ((&x, z), c) in xs[edge..quad_end]
+                .iter()
+                .zip(&mut zs[edge..quad_end])
+                .zip(rgb.iter_mut())
+            {
+                let zt = d / (normal.x * x + a);
+                let u1 = zt * (e1.x * x + b1) - o1;
+                let u2 = zt * (e2.x * x + b2) - o2;
+                let parity = (round_bits(u1 * inv_square) + round_bits(u2 * inv_square)) & 1;
+                *c = light ^ (flip & parity.wrapping_neg());
+                *z = zt;
+            }
+            for (p, out) in rgb
                 .chunks_exact(4)
-                .zip(zs[edge..quad_end].chunks_exact_mut(4))
                 .zip(cs[3 * edge..3 * quad_end].chunks_exact_mut(12))
             {
-                let mut p = [0u32; 4];
-                for i in 0..4 {
-                    let x = x4[i];
-                    let zt = d / (normal.x * x + a);
-                    let u1 = zt * (e1.x * x + b1) - o1;
-                    let u2 = zt * (e2.x * x + b2) - o2;
-                    let parity = (round_bits(u1 * inv_square) + round_bits(u2 * inv_square)) & 1;
-                    p[i] = light ^ (flip & parity.wrapping_neg());
-                    z4[i] = zt;
-                }
                 out[0..4].copy_from_slice(&(p[0] | p[1] << 24).to_le_bytes());
                 out[4..8].copy_from_slice(&(p[1] >> 8 | p[2] << 16).to_le_bytes());
                 out[8..12].copy_from_slice(&(p[2] >> 16 | p[3] << 8).to_le_bytes());
@@ -523,7 +507,6 @@ impl Renderer {
     /// Runs `hit(ray direction, depth so far)` at every pixel of the footprint not already
     /// nearer than `z_near`, and keeps the hits it returns (depth, colour) that are nearer than
     /// what is there.
-    #[inline(never)]
     fn fill(
         &mut self,
         footprint: &Footprint,

@@ -31,8 +31,6 @@ const PALM_GAP: f64 = 0.002;
 const PREGRASP_OFFSET: DVec3 = DVec3::new(-0.02, 0.07, 0.0);
 /// Height of the arc a reaching hand follows above the straight line, metres.
 const REACH_ARC: f64 = 0.04;
-/// Turn of the object about the hand's +Y at the grasp, rad.
-const TILT: f64 = 0.0;
 
 /// Finger angles of a relaxed hand.
 const RELAXED: HandAngles = HandAngles::uniform([0.22, 0.35, 0.2], [0.8, 0.25, 0.15], 0.5);
@@ -52,7 +50,19 @@ pub struct Table {
     pub far_z: f64,
 }
 
-/// Everything about the scene that does not change with time.
+/// Everything about the scene that does not change with time; [`Scene::state_at`] gives the rest.
+/// The state is a pure function of the config and the time.
+///
+/// ```
+/// use dexflow_operators::sources::sim_rig::{Scene, SimRigConfig};
+/// use dexflow_operators::sources::sim_rig::script::Phase;
+/// let scene = Scene::new(&SimRigConfig::default());
+/// let lifted = scene.state_at(5.0); // 8 s episodes: the object is held up at 5 s
+/// assert_eq!(lifted.phase, Phase::Hold);
+/// let (up, _) = scene.table_plane_world();
+/// let rise = up.dot(lifted.object.translation - scene.state_at(0.0).object.translation);
+/// assert!((rise - 0.15).abs() < 1e-9);
+/// ```
 #[derive(Debug, Clone)]
 pub struct Scene {
     /// Length of one episode, seconds.
@@ -118,32 +128,28 @@ impl SceneState {
     }
 }
 
-/// The right hand's frame relative to the object at the grasp: the palm flat on the object's
-/// right face, fingers forward round its front face, thumb round its back face.
+/// Where the object sits in the right hand's frame at the grasp: the palm flat on the object's
+/// right face, the knuckles just beyond its front face (so the fingers wrap round that face)
+/// and the thumb over its back face.
 fn object_in_right_hand(half: DVec3) -> Rigid {
-    // Object axes in the hand frame: width along the hand's +Y (the palm faces -Y), height along
-    // -Z (the little finger is down) and depth along -X.
-    let upright = DQuat::from_mat3(&glam::DMat3::from_cols(
+    // Object axes in the hand frame: its width along the hand's +Y (the palm faces -Y), its
+    // height along -Z (the little finger is down) and its depth along -X.
+    let rotation = DQuat::from_mat3(&glam::DMat3::from_cols(
         DVec3::Y,
         DVec3::NEG_Z,
         DVec3::NEG_X,
     ));
-    // Turn the box so its front face runs parallel to the knuckles (the little finger's is
-    // further back than the index finger's).
-    let tilt = DQuat::from_rotation_y(TILT);
-    let rotation = (tilt * upright).normalize();
-    let front_normal = rotation * DVec3::NEG_Z; // the object's front face (its -z) in the hand frame
-    let index_knuckle = DVec3::new(0.088, 0.0, -0.024);
-    let clearance = hand_model::BONE_RADII[5] + 0.0015;
-    let face_offset = front_normal.dot(index_knuckle) - clearance;
+    // The front face lies one finger radius (and a little) behind the index knuckle, so the
+    // proximal bones can turn through a right angle in front of it.
+    let knuckle = hand_model::rest_joint(Side::Right, 1, 0);
+    let front = knuckle.x - hand_model::BONE_RADII[5] - 0.0015;
     let palm_y = PALM_CENTER[1] - PALM_HALF_EXTENTS[1] - PALM_GAP;
-    let y = palm_y - half.x;
     // The hand's lowest part is about 0.05 m below its centre line: keep it off the table.
-    let z = (0.05 - half.y).max(0.0);
-    // The centre lies depth/2 behind the front face.
-    let along = face_offset - half.z;
-    let x = (along - front_normal.z * z - front_normal.y * y) / front_normal.x;
-    Rigid::new(rotation, DVec3::new(x, y, z))
+    let below = (0.05 - half.y).max(0.0);
+    Rigid::new(
+        rotation.normalize(),
+        DVec3::new(front - half.z, palm_y - half.x, below),
+    )
 }
 
 /// A hand frame in the room: fingers along `forward`, back of the hand towards `dorsal`.
@@ -402,4 +408,119 @@ fn lerp_angles(a: &HandAngles, b: &HandAngles, s: f64) -> HandAngles {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sources::sim_rig::grasp::finger_clearance;
+    use crate::sources::sim_rig::hand_model::{BONE_RADII, FINGERS, finger_chain};
+
+    fn tip_gap(scene: &Scene, angles: &HandAngles, finger: usize) -> f64 {
+        let hand_in_object = scene.object_in_hand.inverse();
+        let (p, _) = finger_chain(Side::Right, finger, &angles.fingers[finger]);
+        let tip = hand_in_object.apply(p[3]);
+        let q = tip.abs() - scene.object_half_extents;
+        q.max(DVec3::ZERO).length() + q.max_element().min(0.0) - BONE_RADII[4 * finger + 3]
+    }
+
+    #[test]
+    fn the_chest_defines_the_world_at_start() {
+        let scene = Scene::new(&SimRigConfig::default());
+        let s = scene.state_at(0.0);
+        assert_eq!(s.chest, Rigid::IDENTITY);
+        assert_eq!(s.camera, CAMERA_IN_CHEST);
+        assert!(
+            scene.state_at(3.0).chest.translation.length() > 1e-4,
+            "it breathes"
+        );
+    }
+
+    #[test]
+    fn the_closed_hand_touches_the_object_with_every_fingertip() {
+        let scene = Scene::new(&SimRigConfig::default());
+        for f in 0..FINGERS {
+            let gap = tip_gap(&scene, &scene.closed, f);
+            assert!(
+                (-0.001..=0.004).contains(&gap),
+                "finger {f}: skin {gap} m off the surface"
+            );
+        }
+        // Other boxes within the accepted sizes: every fingertip within 2 cm.
+        for size in [
+            [0.03, 0.07, 0.03],
+            [0.10, 0.25, 0.06],
+            [0.05, 0.09, 0.04],
+            [0.10, 0.07, 0.03],
+        ] {
+            let mut c = SimRigConfig::default();
+            c.object.size_m = size;
+            let scene = Scene::new(&c);
+            for f in 0..FINGERS {
+                let gap = tip_gap(&scene, &scene.closed, f);
+                assert!(
+                    (-0.001..=0.02).contains(&gap),
+                    "{size:?}, finger {f}: {gap}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn closing_never_pushes_a_finger_into_the_object() {
+        for size in [[0.07, 0.12, 0.05], [0.03, 0.07, 0.03], [0.10, 0.25, 0.06]] {
+            let mut c = SimRigConfig::default();
+            c.object.size_m = size;
+            let scene = Scene::new(&c);
+            let hand_in_object = scene.object_in_hand.inverse();
+            for k in 0..=200 {
+                let a = scene.closing(k as f64 / 200.0);
+                for f in 0..FINGERS {
+                    let d = finger_clearance(
+                        Side::Right,
+                        f,
+                        &a.fingers[f],
+                        &hand_in_object,
+                        scene.object_half_extents,
+                    );
+                    // `finger_clearance` is 0 when touching or inside; touching is allowed only
+                    // at the end of the closing.
+                    assert!(d > 0.0 || k == 200, "{size:?}: finger {f} at {k}/200");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_motion_is_continuous_through_phases_and_episodes() {
+        let scene = Scene::new(&SimRigConfig::default());
+        let dt = 1.0 / 240.0;
+        let mut last = scene.state_at(0.0);
+        for k in 1..(2.0 * scene.cycle_s / dt) as usize {
+            let s = scene.state_at(k as f64 * dt);
+            for side in 0..2 {
+                for j in 0..dexflow_schemas::HAND_JOINTS {
+                    let step =
+                        (s.hands[side].positions[j] - last.hands[side].positions[j]).length();
+                    // A hand moves well under 2 m/s.
+                    assert!(step < 2.0 * dt, "t {}: joint {j} jumps {step} m", s.t_s);
+                }
+            }
+            assert!((s.object.translation - last.object.translation).length() < 2.0 * dt);
+            last = s;
+        }
+    }
+
+    #[test]
+    fn the_table_plane_is_level_in_the_room() {
+        let c = SimRigConfig::default();
+        let scene = Scene::new(&c);
+        let (n, offset) = scene.table_plane_world();
+        let p = c.mount_pitch_deg.to_radians();
+        assert!((n - DVec3::new(0.0, p.cos(), p.sin())).length() < 1e-12);
+        assert_eq!(offset, -c.table.below_chest_m);
+        // The object stands on it.
+        let o = scene.state_at(0.0).object;
+        assert!((n.dot(o.translation) - offset - scene.object_half_extents.y).abs() < 1e-9);
+    }
 }

@@ -94,3 +94,26 @@ impl Tremor3 {
         )
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_seed_gives_one_signal_of_the_requested_size() {
+        let make = |seed| Tremor::new(&mut SplitMix64::new(seed), 0.002, 0.3, 3.0);
+        let (a, b, c) = (make(1), make(1), make(2));
+        let n = 20_000;
+        let mut power = 0.0;
+        for k in 0..n {
+            let t = k as f64 * 0.01;
+            assert_eq!(a.at(t), b.at(t));
+            power += a.at(t) * a.at(t);
+        }
+        let rms = (power / n as f64).sqrt();
+        assert!((rms - 0.002).abs() < 0.0004, "rms {rms}");
+        assert!((1..100).any(|k| a.at(k as f64 * 0.1) != c.at(k as f64 * 0.1)));
+        let silent = Tremor::new(&mut SplitMix64::new(3), 0.0, 0.3, 3.0);
+        assert_eq!(silent.at(1.234), 0.0);
+    }
+}
