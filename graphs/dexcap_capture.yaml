@@ -23,7 +23,8 @@ nodes:
       left_hand: rig/left_hand
       right_hand: rig/right_hand
       rgbd: { from: rig/rgbd, deadline_ms: 100 }
-    config: { delay_ms: 20, max_gap_ms: 50, width: 1280, height: 720 }
+    # Look back past one 60 Hz period plus the rig's render latency, so poses are interpolated.
+    config: { delay_ms: 40, max_gap_ms: 60, width: 1280, height: 720 }
   cloud:
     operator: transform.pointcloud
     inputs:

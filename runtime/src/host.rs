@@ -18,7 +18,7 @@ use iceoryx2::prelude::*;
 use crate::clock::{self, Periodic, SleepResult, now_ns};
 use crate::graph::MissPolicy;
 use crate::histogram::Histogram;
-use crate::launch::{NodeLaunch, stats_service};
+use crate::launch::NodeLaunch;
 use crate::operator::{
     Ctx, InitError, InputMode, InputSlot, Operator, OutputSlot, PortDecl, Step, StepError,
 };
@@ -294,17 +294,7 @@ where
             });
         }
 
-        let stats_name = ServiceName::new(&stats_service(&launch.graph, &launch.node))
-            .map_err(|e| transport(&e))?;
-        let stats_publisher = node
-            .service_builder(&stats_name)
-            .publish_subscribe::<NodeStats>()
-            .enable_safe_overflow(true)
-            .history_size(1)
-            .subscriber_max_buffer_size(4)
-            .max_subscribers(8)
-            .max_publishers(2)
-            .open_or_create()
+        let stats_publisher = crate::stats::open_stats_service(&node, &launch.graph, &launch.node)
             .map_err(|e| transport(&e))?
             .publisher_builder()
             .create()
@@ -413,6 +403,12 @@ where
 
     /// One step at `now`: receive, apply input deadlines and the miss policy, step the operator.
     pub fn step_at(&mut self, now: u64) -> Result<Step, HostError> {
+        self.step_scheduled(now, now)
+    }
+
+    /// One step of a periodic node: the operator sees the scheduled tick time `tick` (the time
+    /// its outputs are true for), while receiving, latency and deadlines use the clock `now`.
+    pub fn step_scheduled(&mut self, tick: u64, now: u64) -> Result<Step, HostError> {
         self.receive(now);
         if let Some(i) = self
             .info
@@ -439,7 +435,7 @@ where
         }
         let t0 = now_ns();
         let mut ctx = Ctx {
-            now_ns: now,
+            now_ns: tick,
             tick: self.steps,
             inputs: &self.inputs,
             outputs: &self.outputs,
@@ -574,7 +570,7 @@ where
             }
             let now = now_ns();
             self.jitter_ns.record(now.saturating_sub(tick.scheduled_ns));
-            if self.step_at(now)? == Step::Done {
+            if self.step_scheduled(tick.scheduled_ns, now)? == Step::Done {
                 return Ok(RunEnd::Done);
             }
             self.housekeeping(now_ns(), false);

@@ -4,7 +4,30 @@
 
 use dexflow_schemas::{FrameName, Header, Plain, Stamped, ZeroCopySend};
 
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+
 use crate::histogram::Histogram;
+use crate::launch::stats_service;
+
+/// Opens (or creates) a node's statistics service. The host publishes on it and the supervisor
+/// and `dexflow top` subscribe; every side opens it through here, so the settings agree.
+pub fn open_stats_service<S: Service>(
+    node: &Node<S>,
+    graph: &str,
+    node_id: &str,
+) -> Result<PortFactory<S, NodeStats, ()>, String> {
+    let name = ServiceName::new(&stats_service(graph, node_id)).map_err(|e| format!("{e:?}"))?;
+    node.service_builder(&name)
+        .publish_subscribe::<NodeStats>()
+        .enable_safe_overflow(true)
+        .history_size(1)
+        .subscriber_max_buffer_size(4)
+        .max_subscribers(8)
+        .max_publishers(2)
+        .open_or_create()
+        .map_err(|e| format!("statistics service of node `{node_id}`: {e:?}"))
+}
 
 /// Most inputs a node reports figures for.
 pub const MAX_REPORTED_INPUTS: usize = 16;

@@ -16,7 +16,7 @@ use iceoryx2::prelude::*;
 
 use crate::control::{self, ControlResponse, MAX_NODES, NodeStatus, command, supervised_state};
 use crate::graph::{CheckedGraph, RestartPolicy};
-use crate::launch::{LAUNCH_ENV, NodeLaunch, PREFIX_ENV, plan, stats_service};
+use crate::launch::{LAUNCH_ENV, NodeLaunch, PREFIX_ENV, plan};
 use crate::node_main::{
     STOP, iceoryx_config, install_stop_handlers, quiet_iceoryx, remove_domain_counter_if_unused,
 };
@@ -266,17 +266,8 @@ pub fn run(graph: &CheckedGraph, opts: &RunOptions) -> Result<RunSummary, RunErr
 
     let mut nodes: BTreeMap<String, Supervised> = BTreeMap::new();
     for (id, launch) in launches {
-        let stats_name = ServiceName::new(&stats_service(name, &id)).map_err(|e| sys(&e))?;
-        let stats = node
-            .service_builder(&stats_name)
-            .publish_subscribe::<NodeStats>()
-            .enable_safe_overflow(true)
-            .history_size(1)
-            .subscriber_max_buffer_size(4)
-            .max_subscribers(8)
-            .max_publishers(2)
-            .open_or_create()
-            .map_err(|e| sys(&e))?
+        let stats = crate::stats::open_stats_service(&node, name, &id)
+            .map_err(RunError::System)?
             .subscriber_builder()
             .create()
             .map_err(|e| sys(&e))?;
