@@ -29,6 +29,16 @@ fn every_stream_of_the_capture_graph_arrives_at_its_rate() {
         ("down/skew", 20.0, 20.0),
         ("cloud/points", 20.0, 60.0),
     ];
+    // Children are killed if the test fails half-way (an `echo` would wait on a stopped stream).
+    struct Reaped(Option<std::process::Child>);
+    impl Drop for Reaped {
+        fn drop(&mut self) {
+            if let Some(mut c) = self.0.take() {
+                let _ = c.kill();
+                let _ = c.wait();
+            }
+        }
+    }
     let spawn = |args: &[&str]| {
         std::process::Command::new(dexflow())
             .args(args)
@@ -37,6 +47,7 @@ fn every_stream_of_the_capture_graph_arrives_at_its_rate() {
             .stdout(std::process::Stdio::piped())
             .stderr(std::process::Stdio::piped())
             .spawn()
+            .map(|c| Reaped(Some(c)))
             .unwrap()
     };
     // Measure all streams at once (each command is one more subscriber of its stream).
@@ -50,15 +61,15 @@ fn every_stream_of_the_capture_graph_arrives_at_its_rate() {
         .collect();
     let mut report = String::new();
     let mut all = Vec::new();
-    for (((topic, nominal, grid), hz), echo) in streams.iter().zip(rates).zip(echoes) {
-        let out = wait_output(hz, LONG);
+    for (((topic, nominal, grid), mut hz), mut echo) in streams.iter().zip(rates).zip(echoes) {
+        let out = wait_output(hz.0.take().unwrap(), LONG);
         let t = String::from_utf8_lossy(&out.stdout).to_string();
         let hz: f64 = t
             .split_whitespace()
             .nth(1)
             .and_then(|v| v.parse().ok())
             .unwrap_or_else(|| panic!("{topic}: {}", text(&out)));
-        let out = wait_output(echo, LONG);
+        let out = wait_output(echo.0.take().unwrap(), LONG);
         let stamps: Vec<u64> = String::from_utf8_lossy(&out.stdout)
             .lines()
             .filter_map(|l| {
