@@ -7,7 +7,6 @@ use std::cell::RefCell;
 use std::collections::{BTreeMap, VecDeque};
 
 use dexflow_operators::transforms::resample::Resample;
-use dexflow_runtime::graph::{MissPolicy, RestartSpec, RtSpec};
 use dexflow_runtime::host::Host;
 use dexflow_runtime::launch::{InputLaunch, NodeLaunch};
 use dexflow_runtime::operator::*;
@@ -140,10 +139,7 @@ fn launch(
     config: serde_json::Value,
 ) -> NodeLaunch {
     NodeLaunch {
-        graph: graph.into(),
-        node: node.into(),
         operator: "t".into(),
-        exe: None,
         config,
         inputs: inputs
             .iter()
@@ -164,14 +160,7 @@ fn launch(
             .iter()
             .map(|(p, s, l)| (p.to_string(), edge(s.clone(), *l)))
             .collect(),
-        rate_hz: None,
-        deadline_ns: None,
-        on_miss: MissPolicy::Warn,
-        spin: false,
-        rt: RtSpec::default(),
-        restart: RestartSpec::default(),
-        ready_timeout_s: 5.0,
-        host: "local".into(),
+        ..NodeLaunch::new(graph, node)
     }
 }
 

@@ -63,6 +63,31 @@ pub struct NodeLaunch {
     pub host: String,
 }
 
+impl NodeLaunch {
+    /// A launch of node `node` of `graph` with no ports, an empty config, input-triggered, and the
+    /// graph file's defaults for everything else (what `plan` gives a node that sets nothing).
+    /// Tests and tools that host an operator by hand fill in the rest.
+    pub fn new(graph: &str, node: &str) -> Self {
+        Self {
+            graph: graph.to_owned(),
+            node: node.to_owned(),
+            operator: String::new(),
+            exe: None,
+            config: serde_json::Value::Null,
+            inputs: BTreeMap::new(),
+            outputs: BTreeMap::new(),
+            rate_hz: None,
+            deadline_ns: None,
+            on_miss: MissPolicy::default(),
+            spin: false,
+            rt: RtSpec::default(),
+            restart: RestartSpec::default(),
+            ready_timeout_s: 10.0,
+            host: crate::graph::LOCAL_HOST.to_owned(),
+        }
+    }
+}
+
 /// Service name of a node's output.
 pub fn output_service(graph: &str, node: &str, output: &str) -> String {
     format!("dexflow/{graph}/{node}/{output}")

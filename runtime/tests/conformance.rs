@@ -4,7 +4,7 @@
 
 use std::collections::BTreeMap;
 
-use dexflow_runtime::graph::{MissPolicy, RestartSpec, RtSpec};
+use dexflow_runtime::graph::MissPolicy;
 use dexflow_runtime::host::{Host, HostError};
 use dexflow_runtime::launch::{InputLaunch, NodeLaunch};
 use dexflow_runtime::operator::*;
@@ -319,10 +319,7 @@ fn launch(
     outputs: &[(&str, &str, usize)],
 ) -> NodeLaunch {
     NodeLaunch {
-        graph: graph.to_owned(),
-        node: node.to_owned(),
         operator: "test".to_owned(),
-        exe: None,
         config: serde_json::Value::Null,
         inputs: inputs
             .iter()
@@ -343,14 +340,7 @@ fn launch(
             .iter()
             .map(|(p, s, l)| (p.to_string(), edge(s, *l)))
             .collect(),
-        rate_hz: None,
-        deadline_ns: None,
-        on_miss: MissPolicy::Warn,
-        spin: false,
-        rt: RtSpec::default(),
-        restart: RestartSpec::default(),
-        ready_timeout_s: 5.0,
-        host: "local".into(),
+        ..NodeLaunch::new(graph, node)
     }
 }
 
