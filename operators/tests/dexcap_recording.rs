@@ -4,14 +4,12 @@
 //! from `start()` for the first frame, as a counted skip later. The hosts run on the local backend
 //! and are stepped by hand; waits have timeouts and nothing asserts a duration.
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use dexflow_operators::sources::dexcap_recording::{
     DEXCAP_INTRINSICS, DexcapRecording, quaternion_from_rotation,
 };
-use dexflow_runtime::graph::{MissPolicy, RestartSpec, RtSpec};
 use dexflow_runtime::host::{Host, HostError};
 use dexflow_runtime::launch::{InputLaunch, NodeLaunch};
 use dexflow_runtime::operator::*;
@@ -352,21 +350,10 @@ fn edge(service: &str, max_slice_len: usize) -> EdgeParams {
 
 fn node(graph: &str, node: &str, config: serde_json::Value) -> NodeLaunch {
     NodeLaunch {
-        graph: graph.to_owned(),
-        node: node.to_owned(),
         operator: "capture.dexcap_recording".to_owned(),
-        exe: None,
         config,
-        inputs: BTreeMap::new(),
-        outputs: BTreeMap::new(),
         rate_hz: Some(60.0),
-        deadline_ns: None,
-        on_miss: MissPolicy::Warn,
-        spin: false,
-        rt: RtSpec::default(),
-        restart: RestartSpec::default(),
-        ready_timeout_s: 5.0,
-        host: "local".into(),
+        ..NodeLaunch::new(graph, node)
     }
 }
 

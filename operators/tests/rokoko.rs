@@ -11,7 +11,6 @@ use dexflow_operators::sources::rokoko::{
 };
 use dexflow_runtime::catalog::{Catalog, PathSegment};
 use dexflow_runtime::clock::now_ns;
-use dexflow_runtime::graph::{MissPolicy, RestartSpec, RtSpec};
 use dexflow_runtime::host::Host;
 use dexflow_runtime::launch::{InputLaunch, NodeLaunch};
 use dexflow_runtime::operator::*;
@@ -284,21 +283,8 @@ fn edge(service: &str) -> EdgeParams {
 
 fn node(graph: &str, node: &str) -> NodeLaunch {
     NodeLaunch {
-        graph: graph.to_owned(),
-        node: node.to_owned(),
         operator: "test".to_owned(),
-        exe: None,
-        config: Value::Null,
-        inputs: Default::default(),
-        outputs: Default::default(),
-        rate_hz: None,
-        deadline_ns: None,
-        on_miss: MissPolicy::Warn,
-        spin: false,
-        rt: RtSpec::default(),
-        restart: RestartSpec::default(),
-        ready_timeout_s: 5.0,
-        host: "local".into(),
+        ..NodeLaunch::new(graph, node)
     }
 }
 

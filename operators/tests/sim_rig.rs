@@ -13,7 +13,6 @@ use dexflow_operators::sources::sim_rig::script::{Phase, phase_at};
 use dexflow_operators::sources::sim_rig::{
     BACKGROUND, DEXCAP_INTRINSICS, OBJECT, SKIN, SimRig, TABLE, hand_model,
 };
-use dexflow_runtime::graph::{MissPolicy, RestartSpec, RtSpec};
 use dexflow_runtime::host::Host;
 use dexflow_runtime::launch::{InputLaunch, NodeLaunch};
 use dexflow_runtime::operator::*;
@@ -143,21 +142,10 @@ fn edge(service: String, max_slice_len: usize) -> EdgeParams {
 
 fn launch(graph: &str, node: &str, config: serde_json::Value) -> NodeLaunch {
     NodeLaunch {
-        graph: graph.to_owned(),
-        node: node.to_owned(),
         operator: "test".to_owned(),
-        exe: None,
         config,
-        inputs: BTreeMap::new(),
-        outputs: BTreeMap::new(),
         rate_hz: Some(60.0),
-        deadline_ns: None,
-        on_miss: MissPolicy::Warn,
-        spin: false,
-        rt: RtSpec::default(),
-        restart: RestartSpec::default(),
-        ready_timeout_s: 5.0,
-        host: "local".into(),
+        ..NodeLaunch::new(graph, node)
     }
 }
 
@@ -1200,5 +1188,166 @@ fn any_image_size_renders() {
             assert_eq!((hd.width, hd.height), (w, h));
             assert_eq!(bytes.len(), hd.color_len() + hd.depth_len());
         }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Golden reference: seed 7 at 160x90, in three phases of the episode, compared with images and
+// poses kept in `tests/golden/sim_rig/`. The other tests check the rig against geometry; this
+// one catches any change at all in what it renders. After an intended change, look at the new
+// PNGs and re-bless: `DEXFLOW_BLESS=1 cargo test -p dexflow-operators --test sim_rig golden`.
+
+/// (phase, script time in s): the script starts at the first tick.
+const GOLDEN_TICKS: [(Phase, &str, f64); 4] = [
+    (Phase::Rest, "rest", 0.0),
+    (Phase::Approach, "approach", 2.5),
+    (Phase::Close, "close", 3.3),
+    (Phase::Lift, "lift", 4.5),
+];
+
+fn golden_dir() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden/sim_rig")
+}
+
+fn write_png(path: &std::path::Path, w: u32, h: u32, colour: png::ColorType, bytes: &[u8]) {
+    let file = std::fs::File::create(path).unwrap();
+    let mut e = png::Encoder::new(std::io::BufWriter::new(file), w, h);
+    e.set_color(colour);
+    e.set_depth(if colour == png::ColorType::Grayscale {
+        png::BitDepth::Sixteen
+    } else {
+        png::BitDepth::Eight
+    });
+    e.write_header().unwrap().write_image_data(bytes).unwrap();
+}
+
+fn read_png(path: &std::path::Path) -> Vec<u8> {
+    let file = std::fs::File::open(path).unwrap_or_else(|e| {
+        panic!(
+            "{}: {e} (bless with DEXFLOW_BLESS=1 after checking the images)",
+            path.display()
+        )
+    });
+    let mut r = png::Decoder::new(std::io::BufReader::new(file))
+        .read_info()
+        .unwrap();
+    let mut buf = vec![0; r.output_buffer_size().unwrap()];
+    let info = r.next_frame(&mut buf).unwrap();
+    buf.truncate(info.buffer_size());
+    buf
+}
+
+#[test]
+fn golden_frames_and_poses_of_seed_7() {
+    let d = domain("golden");
+    let (w, h) = (160u32, 90u32);
+    let mut b = Bench::open(
+        &d,
+        "sr-golden",
+        json!({ "seed": 7, "width": w, "height": h, "depth_every": 1 }),
+    );
+    for (phase, _, s) in GOLDEN_TICKS {
+        let t = 1_000_000_000 + (s * 1e9) as u64;
+        b.tick(t);
+        assert_eq!(phase_at(b.rig.operator().script_time(t), 8.0).0, phase);
+    }
+    let seen = b.seen();
+    assert_eq!(seen.frames.len(), GOLDEN_TICKS.len());
+    let bless = std::env::var_os("DEXFLOW_BLESS").is_some();
+    let dir = golden_dir();
+    let pose = |p: &Pose| json!({ "position": p.position, "orientation": p.orientation });
+    let hand = |j: &HandJoints| json!({ "positions": j.positions, "orientations": j.orientations });
+    let poses = json!(
+        GOLDEN_TICKS
+            .iter()
+            .enumerate()
+            .map(|(i, (_, phase, _))| json!({
+                "phase": phase,
+                "chest": pose(&seen.chest[i]),
+                "left_wrist": pose(&seen.wrists[0][i]),
+                "right_wrist": pose(&seen.wrists[1][i]),
+                "left_hand": hand(&seen.hands[0][i]),
+                "right_hand": hand(&seen.hands[1][i]),
+            }))
+            .collect::<Vec<_>>()
+    );
+    let poses_file = dir.join("poses.json");
+    if bless {
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(&poses_file, serde_json::to_string_pretty(&poses).unwrap()).unwrap();
+    }
+    let golden: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(&poses_file)
+            .unwrap_or_else(|e| panic!("{}: {e}", poses_file.display())),
+    )
+    .unwrap();
+    // Every number to 1e-9 (the file keeps f64s exactly; the slack is for a libm's last bit).
+    fn compare(path: &str, a: &serde_json::Value, b: &serde_json::Value) {
+        match (a, b) {
+            (serde_json::Value::Number(x), serde_json::Value::Number(y)) => {
+                let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());
+                assert!((x - y).abs() <= 1e-9, "{path}: {x} against golden {y}");
+            }
+            (serde_json::Value::Array(x), serde_json::Value::Array(y)) => {
+                assert_eq!(x.len(), y.len(), "{path}");
+                for (i, (x, y)) in x.iter().zip(y).enumerate() {
+                    compare(&format!("{path}[{i}]"), x, y);
+                }
+            }
+            (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
+                assert_eq!(x.len(), y.len(), "{path}");
+                for (k, x) in x {
+                    compare(&format!("{path}.{k}"), x, &y[k]);
+                }
+            }
+            _ => assert_eq!(a, b, "{path}"),
+        }
+    }
+    compare("poses", &poses, &golden);
+
+    for (i, (_, phase, _)) in GOLDEN_TICKS.iter().enumerate() {
+        let (header, bytes) = &seen.frames[i];
+        assert_eq!(header.has_depth, 1, "{phase}: depth on every frame");
+        let colour = &bytes[..header.color_len()];
+        // Depth as the 16-bit big-endian grey PNGs that DexCap writes.
+        let depth: Vec<u8> = bytes[header.color_len()..]
+            .chunks_exact(2)
+            .flat_map(|c| [c[1], c[0]])
+            .collect();
+        let (cf, df) = (
+            dir.join(format!("{phase}_colour.png")),
+            dir.join(format!("{phase}_depth.png")),
+        );
+        if bless {
+            write_png(&cf, w, h, png::ColorType::Rgb, colour);
+            write_png(&df, w, h, png::ColorType::Grayscale, &depth);
+        }
+        let (gc, gd) = (read_png(&cf), read_png(&df));
+        assert_eq!(gc.len(), colour.len(), "{phase}: colour size");
+        assert_eq!(gd.len(), depth.len(), "{phase}: depth size");
+        // A pixel whose ray grazes an edge may flip; more than 0.5% of them flipping is a change.
+        let n = (w * h) as usize;
+        let depth_off = (0..n)
+            .filter(|&k| {
+                let a = u16::from_be_bytes([depth[2 * k], depth[2 * k + 1]]);
+                let g = u16::from_be_bytes([gd[2 * k], gd[2 * k + 1]]);
+                a.abs_diff(g) > 2
+            })
+            .count();
+        let colour_off = (0..n)
+            .filter(|&k| (0..3).any(|c| colour[3 * k + c].abs_diff(gc[3 * k + c]) > 8))
+            .count();
+        assert!(
+            depth_off * 200 <= n && colour_off * 200 <= n,
+            "{phase}: {depth_off} depth and {colour_off} colour pixels of {n} differ from {}",
+            dir.display()
+        );
+        // The golden images are not blank: the scene is in them.
+        let distinct: std::collections::BTreeSet<_> = gd.chunks_exact(2).collect();
+        assert!(
+            distinct.len() > 50,
+            "{phase}: golden depth has {} values",
+            distinct.len()
+        );
     }
 }

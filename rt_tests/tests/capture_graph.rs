@@ -1,6 +1,9 @@
 //! `graphs/dexcap_capture.yaml` end to end as real processes: every stream arrives, its capture
 //! stamps lie on its schedule's grid to the nanosecond, and its rate (measured from the stamps by
-//! `dexflow hz` while the graph runs) is printed and never above its schedule.
+//! `dexflow hz` while the graph runs) is its schedule's, by counting: every tick of the schedule
+//! in the measured window either delivered a sample, or is one the subscriber lost (a sequence
+//! gap) or one the node counted as skipped (an overrun, reported in the run's summary). How fast
+//! the machine is only changes how many fall in the last two groups, never whether they add up.
 
 use std::time::Duration;
 
@@ -11,7 +14,7 @@ const LONG: Duration = Duration::from_secs(120);
 #[test]
 fn every_stream_of_the_capture_graph_arrives_at_its_rate() {
     let p = prefix("capture");
-    let run = Running::start(&p, "graphs/dexcap_capture.yaml", &[]);
+    let run = Running::start(&p, "graphs/dexcap_capture.yaml", &["--summary"]);
     wait_for(LONG, "all nodes running", || {
         ps(&p, "dexcap-capture").filter(|r| r.len() == 3 && r.iter().all(|n| n.2 == "running"))
     });
@@ -63,11 +66,7 @@ fn every_stream_of_the_capture_graph_arrives_at_its_rate() {
     let mut all = Vec::new();
     for (((topic, nominal, grid), mut hz), mut echo) in streams.iter().zip(rates).zip(echoes) {
         let out = wait_output(hz.0.take().unwrap(), LONG);
-        let t = String::from_utf8_lossy(&out.stdout).to_string();
-        let hz: f64 = t
-            .split_whitespace()
-            .nth(1)
-            .and_then(|v| v.parse().ok())
+        let hz = Rate::parse(&String::from_utf8_lossy(&out.stdout))
             .unwrap_or_else(|| panic!("{topic}: {}", text(&out)));
         let out = wait_output(echo.0.take().unwrap(), LONG);
         let stamps: Vec<u64> = String::from_utf8_lossy(&out.stdout)
@@ -115,18 +114,88 @@ fn every_stream_of_the_capture_graph_arrives_at_its_rate() {
         }
         let interpolated = stamps.iter().filter(|&&s| on(s, grid0, 20.0)).count();
         report.push_str(&format!(
-            "{topic}: {hz:.1} Hz (nominal {nominal}); {} stamps on schedule, {interpolated} on the 20 Hz grid\n",
+            "{topic}: {:.2} Hz over {} samples (nominal {nominal}), {} lost in delivery; {} echoed stamps on schedule, {interpolated} on the 20 Hz grid\n",
+            hz.hz,
+            hz.samples,
+            hz.lost,
             stamps.len()
         ));
-        // Speed depends on the machine's load, so only the upper bound is asserted: never faster
-        // than its schedule. The rate figures are printed for the record.
+        assert!(hz.samples >= 2, "{topic}: {} samples\n{report}", hz.samples);
+    }
+    let out = run.interrupt(LONG);
+    assert!(out.status.success(), "{}", text(&out));
+    let summary = String::from_utf8_lossy(&out.stdout).to_string();
+    // The SKIPPED column of the run's per-node table.
+    let skipped = |node: &str| -> u64 {
+        summary
+            .lines()
+            .find(|l| l.split_whitespace().next() == Some(node))
+            .and_then(|l| l.split_whitespace().nth(8)?.parse().ok())
+            .unwrap_or_else(|| panic!("no `{node}` row in the summary:\n{summary}"))
+    };
+    // Streams published once per tick of their node's schedule, with their stamps on it: the
+    // rig's at 60 Hz, the resampler's skew report at 20 Hz.
+    for (topic, node, rate) in [
+        ("rig/chest", "rig", 60.0),
+        ("rig/left_wrist", "rig", 60.0),
+        ("rig/right_hand", "rig", 60.0),
+        ("rig/rgbd", "rig", 60.0),
+        ("down/skew", "down", 20.0),
+    ] {
+        let r = &all.iter().find(|s| s.0 == topic).unwrap().3;
+        let ticks = ((r.last_capture - r.first_capture) as f64 * rate / 1e9).round() as u64 + 1;
+        let published = r.last_seq - r.first_seq + 1;
         assert!(
-            *hz > 0.0 && *hz <= nominal * 1.1,
-            "{topic}: {hz} Hz against {nominal} Hz\n{report}"
+            published <= ticks,
+            "{topic}: {published} samples published in {ticks} ticks\n{report}"
+        );
+        let untaken = ticks - published;
+        let counted = skipped(node);
+        report.push_str(&format!(
+            "{topic}: {ticks} ticks at {rate} Hz in the window = {} received + {} lost in delivery + {untaken} skipped ({counted} counted by `{node}` over the run)\n",
+            r.samples, r.lost
+        ));
+        assert_eq!(r.samples + r.lost, published, "{topic}\n{report}");
+        assert!(
+            untaken <= counted,
+            "{topic}: {untaken} ticks without a sample, but `{node}` counted {counted} skipped\n{report}\n{summary}"
         );
     }
     println!("{report}");
-    let out = run.interrupt(LONG);
-    assert!(out.status.success(), "{}", text(&out));
     assert_eq!(leftovers(&p), Vec::<String>::new());
+}
+
+/// What `dexflow hz --for` printed.
+#[derive(Debug)]
+struct Rate {
+    hz: f64,
+    samples: u64,
+    lost: u64,
+    first_seq: u64,
+    last_seq: u64,
+    first_capture: u64,
+    last_capture: u64,
+}
+
+impl Rate {
+    /// `<service>: <hz> Hz over <n> samples; seq <a>..<b> (<k> lost in delivery); capture <c>..<d> ns`
+    fn parse(out: &str) -> Option<Rate> {
+        let w: Vec<&str> = out.split_whitespace().collect();
+        let after = |key: &str| w.iter().position(|t| *t == key).map(|i| w[i + 1]);
+        let range = |key: &str| -> Option<(u64, u64)> {
+            let (a, b) = after(key)?.split_once("..")?;
+            Some((a.parse().ok()?, b.parse().ok()?))
+        };
+        let (first_seq, last_seq) = range("seq")?;
+        let (first_capture, last_capture) = range("capture")?;
+        Some(Rate {
+            hz: w.get(1)?.parse().ok()?,
+            samples: after("over")?.parse().ok()?,
+            lost: w.iter().find_map(|t| t.strip_prefix('('))?.parse().ok()?,
+            first_seq,
+            last_seq,
+            first_capture,
+            last_capture,
+        })
+    }
 }

@@ -341,11 +341,7 @@ fn a_type_mismatch_between_two_processes_is_caught_when_the_port_opens() {
         max_slice_len: 64,
     };
     let launch = NodeLaunch {
-        graph: "mismatch".into(),
-        node: "intruder".into(),
         operator: "diag.blob_sink".into(),
-        exe: None,
-        config: serde_json::Value::Null,
         inputs: [(
             "blob".to_string(),
             InputLaunch {
@@ -358,15 +354,8 @@ fn a_type_mismatch_between_two_processes_is_caught_when_the_port_opens() {
         )]
         .into_iter()
         .collect(),
-        outputs: Default::default(),
-        rate_hz: None,
-        deadline_ns: None,
-        on_miss: Default::default(),
-        spin: false,
-        rt: Default::default(),
-        restart: Default::default(),
         ready_timeout_s: 5.0,
-        host: "local".into(),
+        ..NodeLaunch::new("mismatch", "intruder")
     };
     let child = std::process::Command::new(dexflow())
         .arg("node")

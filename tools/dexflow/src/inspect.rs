@@ -397,9 +397,12 @@ pub fn hz(
     let until = duration.map(|d| Instant::now() + d);
     let mut window_start = Instant::now();
     let (mut first, mut last, mut n, mut window) = (None::<u64>, 0u64, 0u64, 0u64);
+    let (mut first_seq, mut last_seq) = (None::<u64>, 0u64);
     watch(&service, until, |h, _| {
         first.get_or_insert(h.capture_ns);
+        first_seq.get_or_insert(h.seq);
         last = h.capture_ns;
+        last_seq = h.seq;
         n += 1;
         window += 1;
         if duration.is_none() && window_start.elapsed() >= Duration::from_secs(1) {
@@ -414,13 +417,19 @@ pub fn hz(
     })?;
     if let Some(d) = duration {
         // The rate from the capture stamps: the spacing of the data, not of its delivery.
-        let span = first.map_or(0.0, |f| (last - f) as f64 * 1e-9);
+        let span = first.map_or(0.0, |f| last.saturating_sub(f) as f64 * 1e-9);
         if n < 2 || span <= 0.0 {
             println!("{service}: no rate: {n} samples in {d:?}");
         } else {
+            // Samples the publisher sent in the window that this subscriber never saw (its
+            // queue overflowed): the gaps in the sequence numbers.
+            let sent = last_seq.saturating_sub(first_seq.unwrap_or(0)) + 1;
             println!(
-                "{service}: {:.2} Hz over {n} samples",
-                (n - 1) as f64 / span
+                "{service}: {:.2} Hz over {n} samples; seq {}..{last_seq} ({} lost in delivery); capture {}..{last} ns",
+                (n - 1) as f64 / span,
+                first_seq.unwrap_or(0),
+                sent.saturating_sub(n),
+                first.unwrap_or(0),
             );
         }
     }
