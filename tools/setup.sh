@@ -4,9 +4,19 @@
 # Usage: bash tools/setup.sh        (as root or in a venv; prints one line saying what it did)
 set -euo pipefail
 
-# "pip-name==version import-name", one a line. Extend here (e.g. mcap, rerun-sdk).
+# "pip-name==version import-name", one a line. Extend here.
+#   mcap                       the validating reader of ../shared/tools/check_mcap.py; the writer of
+#                              tools/python/make_foxglove_mcap.py
+#   protobuf                   the runtime of the Foxglove schemas (7.x reads their generated code)
+#   foxglove-schemas-protobuf  Foxglove's well-known schemas as Python classes (make_foxglove_mcap.py)
+#   rerun-sdk                  the `rerun` CLI (mcap check/convert, rrd verify) and rerun.chunk.RrdReader
+#                              of tools/python/check_rerun.py; brings numpy and pyarrow
 PACKAGES=(
     "iceoryx2==0.10.0 iceoryx2"
+    "mcap==1.6.0 mcap"
+    "protobuf==7.37.0 google.protobuf"
+    "foxglove-schemas-protobuf==0.4.0 foxglove_schemas_protobuf"
+    "rerun-sdk==0.41.0 rerun"
 )
 
 PYTHON="${PYTHON:-python3}"
@@ -15,31 +25,49 @@ if ! command -v "$PYTHON" >/dev/null 2>&1; then
     echo "setup.sh: error: $PYTHON not found; install python3 (apt-get install python3 python3-pip)" >&2
     exit 1
 fi
-if ! "$PYTHON" -m pip --version >/dev/null 2>&1; then
-    echo "setup.sh: error: pip for $PYTHON not found; install it (apt-get install python3-pip)" >&2
-    exit 1
-fi
 
-installed_version() {
-    # Prints the installed version of pip package $1, or nothing.
-    "$PYTHON" -m pip show --disable-pip-version-check "$1" 2>/dev/null | sed -n 's/^Version: //p'
+missing_packages() {
+    # Prints, one a line, those of the entries "$@" ("pip-name==version import-name") whose package is
+    # not installed at that version or does not import. One Python run for all of them (pip show takes
+    # a second or two each), so a run with nothing to do stays quick.
+    "$PYTHON" - "$@" <<'PY'
+import importlib
+import importlib.metadata
+import sys
+
+for entry in sys.argv[1:]:
+    spec, module = entry.split(" ", 1)
+    name, version = spec.split("==", 1)
+    try:
+        ok = importlib.metadata.version(name) == version
+        if ok:
+            importlib.import_module(module)
+    except BaseException:  # not installed, or installed but broken
+        ok = False
+    if not ok:
+        print(entry)
+PY
 }
 
+if ! missing="$(missing_packages "${PACKAGES[@]}" 2>/dev/null)"; then
+    missing="$(printf '%s\n' "${PACKAGES[@]}")"
+fi
 wanted=()
 skipped=()
 for entry in "${PACKAGES[@]}"; do
     spec="${entry%% *}"
-    module="${entry##* }"
-    name="${spec%%==*}"
-    version="${spec#*==}"
-    if [ "$(installed_version "$name")" = "$version" ] && "$PYTHON" -c "import $module" >/dev/null 2>&1; then
-        skipped+=("$spec")
-    else
+    if printf '%s\n' "$missing" | grep -qxF -- "$entry"; then
         wanted+=("$spec")
+    else
+        skipped+=("$spec")
     fi
 done
 
 if [ "${#wanted[@]}" -gt 0 ]; then
+    if ! "$PYTHON" -m pip --version >/dev/null 2>&1; then
+        echo "setup.sh: error: pip for $PYTHON not found; install it (apt-get install python3-pip)" >&2
+        exit 1
+    fi
     # Debian's system Python refuses pip installs outside a venv (PEP 668) unless told otherwise.
     PIP_EXTRA=()
     if [ -z "${VIRTUAL_ENV:-}" ] \
@@ -57,16 +85,15 @@ if [ "${#wanted[@]}" -gt 0 ]; then
         exit 1
     fi
     rm -f "$log"
-    for entry in "${PACKAGES[@]}"; do
-        spec="${entry%% *}"
-        module="${entry##* }"
-        name="${spec%%==*}"
-        version="${spec#*==}"
-        if [ "$(installed_version "$name")" != "$version" ] || ! "$PYTHON" -c "import $module" >/dev/null 2>&1; then
-            echo "setup.sh: error: $spec does not import as '$module' after installing" >&2
-            exit 1
+    if ! missing="$(missing_packages "${PACKAGES[@]}")" || [ -n "$missing" ]; then
+        if [ -z "$missing" ]; then
+            echo "setup.sh: error: $PYTHON failed while checking the installed packages" >&2
         fi
-    done
+        printf '%s\n' "$missing" | while read -r spec module; do
+            [ -n "$spec" ] && echo "setup.sh: error: $spec does not import as '$module' after installing" >&2
+        done
+        exit 1
+    fi
     echo "setup.sh: installed ${wanted[*]}${skipped:+; already present: ${skipped[*]}}"
 else
     echo "setup.sh: nothing to do; already present: ${skipped[*]}"

@@ -108,6 +108,8 @@ pub fn control_service(graph: &str) -> String {
 pub const EXTRA_SUBSCRIBERS: usize = 6;
 /// Default queue of a latest-value input.
 pub const DEFAULT_QUEUE: usize = 2;
+/// Buffer of a recorded slice edge (RGB-D, clouds): frames the recorder may take late.
+pub const RECORDER_SLICE_QUEUE: usize = 4;
 /// Largest queue any subscriber of a fixed-size edge may ask for.
 pub const MAX_FIXED_QUEUE: usize = 16;
 
@@ -135,9 +137,19 @@ pub fn plan(g: &CheckedGraph) -> BTreeMap<String, NodeLaunch> {
                 .filter_map(|i| i.queue)
                 .max()
                 .unwrap_or(DEFAULT_QUEUE);
-            // Big payloads get small buffers: shared memory is sized for the maxima.
+            let recorded = g
+                .spec
+                .record
+                .as_ref()
+                .is_some_and(|r| r.records(&format!("{id}/{}", out.name)));
+            // Big payloads get small buffers: shared memory is sized for the maxima. A recorded
+            // one gets room for the recorder to take a few frames late.
             let buffer = if slice {
-                largest_queue.max(DEFAULT_QUEUE)
+                largest_queue.max(DEFAULT_QUEUE).max(if recorded {
+                    RECORDER_SLICE_QUEUE
+                } else {
+                    0
+                })
             } else {
                 largest_queue.max(MAX_FIXED_QUEUE)
             };
@@ -218,6 +230,56 @@ pub fn plan(g: &CheckedGraph) -> BTreeMap<String, NodeLaunch> {
                 restart: spec.restart.clone(),
                 ready_timeout_s: spec.ready_timeout_s.unwrap_or(10.0),
                 host: checked.host.clone(),
+            },
+        );
+    }
+    if let Some(r) = &g.spec.record {
+        let mut inputs = BTreeMap::new();
+        let mut streams = BTreeMap::new();
+        let mut host = None;
+        for (id, node) in &g.nodes {
+            for out in &node.description.outputs {
+                let stream = format!("{id}/{}", out.name);
+                if !r.records(&stream) {
+                    continue;
+                }
+                let Some(edge) = edges.get(&(id.clone(), out.name.clone())) else {
+                    continue;
+                };
+                host.get_or_insert_with(|| node.host.clone());
+                streams.insert(stream.clone(), out.type_name.clone());
+                inputs.insert(
+                    stream.clone(),
+                    InputLaunch {
+                        edge: edge.clone(),
+                        queue: edge.buffer,
+                        deadline_ns: None,
+                        trigger: true,
+                        from: stream,
+                    },
+                );
+            }
+        }
+        let config = crate::record::recorder::RecorderConfig {
+            spec: r.clone(),
+            graph_file: g.file.display().to_string(),
+            streams,
+            node_configs: g
+                .spec
+                .nodes
+                .iter()
+                .map(|(id, n)| (id.clone(), n.config.clone()))
+                .collect(),
+        };
+        let node = crate::record::recorder::RECORDER_NODE;
+        plan.insert(
+            node.to_owned(),
+            NodeLaunch {
+                operator: crate::record::recorder::RECORDER_KIND.to_owned(),
+                config: serde_json::to_value(config).unwrap_or_default(),
+                inputs,
+                host: host.unwrap_or_else(|| crate::graph::LOCAL_HOST.to_owned()),
+                ..NodeLaunch::new(graph, node)
             },
         );
     }

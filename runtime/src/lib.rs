@@ -12,6 +12,7 @@ pub mod launch;
 pub mod node_main;
 pub mod operator;
 pub mod port;
+pub mod record;
 pub mod rt;
 pub mod stats;
 pub mod supervisor;

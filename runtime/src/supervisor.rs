@@ -36,6 +36,8 @@ pub struct RunOptions {
     pub node_exe: std::path::PathBuf,
     /// Print one line per node state change.
     pub verbose: bool,
+    /// Nodes not to start (their streams come from elsewhere, e.g. `dexflow replay`).
+    pub exclude: std::collections::BTreeSet<String>,
 }
 
 /// Why a run failed.
@@ -252,6 +254,7 @@ pub fn run(graph: &CheckedGraph, opts: &RunOptions) -> Result<RunSummary, RunErr
     sweep(&node);
 
     let mut launches = plan(graph);
+    launches.retain(|id, _| !opts.exclude.contains(id));
     if let Some(h) = &opts.host {
         launches.retain(|_, l| &l.host == h);
         if launches.is_empty() {
@@ -491,16 +494,29 @@ fn answer_control(
 }
 
 fn shutdown(node: &Node<ipc::Service>, nodes: &mut BTreeMap<String, Supervised>) {
-    for n in nodes.values_mut() {
+    // The recorder goes last, so it keeps what the others sent until they stopped, and it gets
+    // longer: it may have a queue of samples to write.
+    let is_recorder = |n: &Supervised| n.launch.operator == crate::record::recorder::RECORDER_KIND;
+    stop_some(nodes, |n| !is_recorder(n), Duration::from_secs(3));
+    stop_some(nodes, is_recorder, Duration::from_secs(60));
+    sweep(node);
+}
+
+fn stop_some(
+    nodes: &mut BTreeMap<String, Supervised>,
+    which: impl Fn(&Supervised) -> bool,
+    grace: Duration,
+) {
+    for n in nodes.values_mut().filter(|n| which(n)) {
         if n.child.is_some() {
             n.state = supervised_state::STOPPING;
             signal(n.pid, libc::SIGTERM);
         }
     }
-    let deadline = Instant::now() + Duration::from_secs(3);
+    let deadline = Instant::now() + grace;
     loop {
         let mut alive = false;
-        for n in nodes.values_mut() {
+        for n in nodes.values_mut().filter(|n| which(n)) {
             if let Some(c) = n.child.as_mut() {
                 match c.try_wait() {
                     Ok(Some(_)) | Err(_) => {
@@ -515,11 +531,12 @@ fn shutdown(node: &Node<ipc::Service>, nodes: &mut BTreeMap<String, Supervised>)
             break;
         }
         if Instant::now() > deadline {
-            for n in nodes.values_mut() {
+            for n in nodes.values_mut().filter(|n| which(n)) {
                 if let Some(mut c) = n.child.take() {
                     eprintln!(
-                        "dexflow: node `{}` did not stop within 3 s; killing it",
-                        n.launch.node
+                        "dexflow: node `{}` did not stop within {} s; killing it",
+                        n.launch.node,
+                        grace.as_secs()
                     );
                     let _ = c.kill();
                     let _ = c.wait();
@@ -529,5 +546,4 @@ fn shutdown(node: &Node<ipc::Service>, nodes: &mut BTreeMap<String, Supervised>)
         }
         std::thread::sleep(Duration::from_millis(10));
     }
-    sweep(node);
 }

@@ -140,6 +140,7 @@ pub fn check(graph: &LoadedGraph, catalog: &dyn Catalog) -> Result<CheckedGraph,
     }
     c.edges(&described);
     c.cycles();
+    c.record(&described);
 
     // A partial graph always comes with the loader's diagnostics of what is missing.
     debug_assert!(!c.diags.is_empty() || graph.is_complete());
@@ -492,6 +493,122 @@ impl<'g> Checker<'g> {
     }
 
     /// Inputs against the declared ports, `from` against the producers, types and deadlines.
+    /// The `record:` section: its recorder node's id is free, its stream patterns name streams
+    /// that exist, its attachments exist, and its sizes make sense.
+    fn record(&mut self, described: &BTreeMap<&str, OperatorDescription>) {
+        use crate::record::recorder::RECORDER_NODE;
+        let graph = self.graph;
+        let Some(r) = &graph.spec.record else { return };
+        if graph.spec.nodes.contains_key(RECORDER_NODE) {
+            self.error(
+                self.key_at(&node_path(RECORDER_NODE, &[])),
+                format!("node id `{RECORDER_NODE}` is taken by the recorder of `record:`"),
+                "rename the node",
+            );
+        }
+        let streams: Vec<String> = described
+            .iter()
+            .flat_map(|(id, d)| d.outputs.iter().map(move |o| format!("{id}/{}", o.name)))
+            .collect();
+        let lists = [
+            ("streams", r.streams.clone().unwrap_or_default()),
+            ("exclude", r.exclude.clone()),
+        ];
+        for (field, list) in lists {
+            for (i, pattern) in list.iter().enumerate() {
+                let at = self.at(&[key("record"), key(field), PathSegment::Index(i)]);
+                let Some((node, _)) = pattern.split_once('/') else {
+                    self.error(
+                        at,
+                        format!("`{pattern}` is not a stream"),
+                        "write `node/output` or `node/*`",
+                    );
+                    continue;
+                };
+                if !graph.spec.nodes.contains_key(node) {
+                    let guess = closest(node, graph.spec.nodes.keys().map(String::as_str))
+                        .map(|c| format!("did you mean `{c}`?"))
+                        .unwrap_or_else(|| "see `nodes:`".into());
+                    self.error(at, format!("`{pattern}`: there is no node `{node}`"), guess);
+                } else if described.contains_key(node)
+                    && !streams
+                        .iter()
+                        .any(|s| crate::record::spec::matches(pattern, s))
+                {
+                    let outs: Vec<&str> = streams
+                        .iter()
+                        .filter(|s| s.starts_with(&format!("{node}/")))
+                        .map(String::as_str)
+                        .collect();
+                    self.error(
+                        at,
+                        format!("`{pattern}`: node `{node}` has no such output"),
+                        format!("its streams: {}", backticked(&outs)),
+                    );
+                }
+            }
+        }
+        let base = graph
+            .file
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_default();
+        for (i, a) in r.attachments.iter().enumerate() {
+            if !base.join(a).is_file() {
+                self.error(
+                    self.at(&[key("record"), key("attachments"), PathSegment::Index(i)]),
+                    format!("attachment `{a}` does not exist"),
+                    format!(
+                        "paths are relative to the graph file's folder `{}`",
+                        base.display()
+                    ),
+                );
+            }
+        }
+        let mut positive = |field: &[&str], ok: bool, help: &str| {
+            if !ok {
+                let path: Vec<PathSegment> = std::iter::once("record")
+                    .chain(field.iter().copied())
+                    .map(key)
+                    .collect();
+                let at = self.at(&path);
+                self.error(
+                    at,
+                    format!("`record.{}` is out of range", field.join(".")),
+                    help.to_owned(),
+                );
+            }
+        };
+        positive(
+            &["chunk_kib"],
+            (16..=1 << 20).contains(&r.chunk_kib),
+            "use 16 KiB to 1 GiB",
+        );
+        positive(
+            &["flush_ms"],
+            (1..=60_000).contains(&r.flush_ms),
+            "use 1 to 60000 ms",
+        );
+        positive(
+            &["queue_mb"],
+            (1..=1 << 20).contains(&r.queue_mb),
+            "use at least 1 MB",
+        );
+        if let Some(split) = &r.split {
+            let ok = |v: Option<f64>| v.is_none_or(|v| v.is_finite() && v > 0.0);
+            positive(
+                &["split", "max_mb"],
+                ok(split.max_mb),
+                "a positive number of MB",
+            );
+            positive(
+                &["split", "max_s"],
+                ok(split.max_s),
+                "a positive number of seconds",
+            );
+        }
+    }
+
     fn edges(&mut self, described: &BTreeMap<&str, OperatorDescription>) {
         let spec = &self.graph.spec;
         for (id, node) in &spec.nodes {

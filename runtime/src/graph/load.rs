@@ -363,7 +363,7 @@ impl Loader<'_> {
                 },
                 "record" => {
                     let before = self.diags.len();
-                    match self.field::<Option<serde_json::Value>>(doc, de, &path) {
+                    match self.field::<Option<crate::record::spec::RecordSpec>>(doc, de, &path) {
                         Some(record) => {
                             self.non_finite(&e.value);
                             (self.diags.len() == before).then(|| spec.record = record)

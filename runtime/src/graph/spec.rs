@@ -20,7 +20,7 @@ pub struct GraphFile {
     pub hosts: BTreeMap<String, HostSpec>,
     /// Recording of streams to MCAP; absent means nothing is recorded.
     #[serde(default)]
-    pub record: Option<serde_json::Value>,
+    pub record: Option<crate::record::spec::RecordSpec>,
     /// The nodes, by id.
     pub nodes: BTreeMap<String, NodeSpec>,
 }

@@ -1,6 +1,7 @@
 //! `dexflow`: check, run and inspect dataflow graphs.
 
 mod inspect;
+mod mcap_tools;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -43,6 +44,45 @@ enum Cmd {
         /// Print per-node figures at the end.
         #[arg(long)]
         summary: bool,
+        /// Record every stream to this MCAP file (overrides `record.path`; records with the
+        /// defaults when the graph has no `record:` section).
+        #[arg(long, value_name = "FILE.mcap")]
+        record: Option<String>,
+        /// Do not record, even if the graph has a `record:` section.
+        #[arg(long, conflicts_with = "record")]
+        no_record: bool,
+    },
+    /// Play a recording into a graph in place of its source nodes.
+    Replay {
+        /// The recording.
+        file: PathBuf,
+        /// The graph whose nodes run on the recorded data.
+        #[arg(long)]
+        graph: PathBuf,
+        /// Nodes the recording stands in for (default: the source nodes whose outputs it has).
+        #[arg(long, value_delimiter = ',')]
+        nodes: Vec<String>,
+        /// Pace relative to the recording: `1` (default) original timing, `2` twice as fast,
+        /// `max` as fast as possible.
+        #[arg(long, default_value = "1")]
+        speed: String,
+        /// One tick per Enter.
+        #[arg(long, conflicts_with = "speed")]
+        step: bool,
+        /// Publish the recorded stamps unchanged (default: moved to the replay's clock).
+        #[arg(long)]
+        keep_stamps: bool,
+        /// Record the replayed graph's streams too (to this file).
+        #[arg(long, value_name = "FILE.mcap")]
+        record: Option<String>,
+        /// Print per-node figures at the end.
+        #[arg(long)]
+        summary: bool,
+    },
+    /// Inspect and repair MCAP recordings.
+    Mcap {
+        #[command(subcommand)]
+        what: McapCmd,
     },
     /// Run one node (started by `dexflow run`; reads DEXFLOW_NODE_LAUNCH).
     #[command(hide = true)]
@@ -113,6 +153,178 @@ enum SchemaCmd {
     },
     /// Field layouts of every message type, as JSON (used by clients in other languages).
     Layouts,
+    /// dexflow's own protobuf messages (`schemas/proto/dexflow.proto`).
+    Proto {
+        /// Write it to this file instead of printing it.
+        #[arg(long)]
+        write: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
+enum McapCmd {
+    /// Topics, schemas, counts, rates, duration, attachments, metadata and the recorder's drops.
+    Info {
+        /// The recording.
+        file: PathBuf,
+    },
+    /// Copy every complete message of a damaged or cut-short recording into a new, valid file.
+    Recover {
+        /// The damaged recording.
+        input: PathBuf,
+        /// The new file (must not exist).
+        output: PathBuf,
+    },
+}
+
+/// Applies `--record FILE` / `--no-record` to a graph's `record:` section.
+fn set_recording(g: &mut graph::CheckedGraph, record: Option<String>, no_record: bool) {
+    if no_record {
+        g.spec.record = None;
+    } else if let Some(path) = record {
+        let mut r = g.spec.record.take().unwrap_or_default();
+        r.path = path;
+        g.spec.record = Some(r);
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn replay(
+    file: &Path,
+    graph_file: &Path,
+    nodes: Vec<String>,
+    speed: &str,
+    step: bool,
+    keep_stamps: bool,
+    record: Option<String>,
+    summary: bool,
+) -> Result<ExitCode> {
+    use dexflow_runtime::record::replay;
+    use std::sync::atomic::Ordering;
+    let Ok(mut g) = load_checked(graph_file) else {
+        bail!("`{}` has errors; nothing was started", graph_file.display());
+    };
+    let had_record = g.spec.record.is_some();
+    set_recording(&mut g, record.clone(), record.is_none());
+    if had_record && record.is_none() {
+        eprintln!(
+            "replay: the graph's `record:` section is ignored (use --record FILE to record the replay)"
+        );
+    }
+    let speed = match speed {
+        "max" | "inf" => None,
+        s => match s.parse::<f64>() {
+            Ok(v) if v.is_finite() && v > 0.0 => Some(v),
+            _ => bail!("--speed `{s}`: a positive number or `max`"),
+        },
+    };
+    let recorded = replay::streams_of(file).map_err(anyhow::Error::msg)?;
+    if recorded.is_empty() {
+        bail!("{}: no dexflow streams in this recording", file.display());
+    }
+    let replaced: std::collections::BTreeSet<String> = if nodes.is_empty() {
+        replay::default_replaced(&g, &recorded)
+    } else {
+        nodes.into_iter().collect()
+    };
+    if replaced.is_empty() {
+        bail!(
+            "{} has none of the source nodes' streams of graph `{}` (it has {}); name the nodes with --nodes",
+            file.display(),
+            g.spec.graph,
+            recorded.keys().cloned().collect::<Vec<_>>().join(", ")
+        );
+    }
+    for n in &replaced {
+        if !g.nodes.contains_key(n) {
+            bail!("graph `{}` has no node `{n}`", g.spec.graph);
+        }
+    }
+    eprintln!(
+        "replay: {} stands in for {}",
+        file.display(),
+        replaced
+            .iter()
+            .map(|n| format!("`{n}`"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let opts = dexflow_runtime::supervisor::RunOptions {
+        host: None,
+        duration: None,
+        node_exe: std::env::current_exe().context("cannot find the dexflow executable")?,
+        verbose: true,
+        exclude: replaced.clone(),
+    };
+    let graph_name = g.spec.graph.clone();
+    let expected = g.nodes.len() - replaced.len() + usize::from(g.spec.record.is_some());
+    let (g2, opts2) = (g.clone(), opts.clone());
+    let supervisor = std::thread::spawn(move || dexflow_runtime::supervisor::run(&g2, &opts2));
+    // Publish only once every node runs, so none misses the start of the recording.
+    let ready_by = std::time::Instant::now() + Duration::from_secs(120);
+    loop {
+        if supervisor.is_finished() {
+            break;
+        }
+        let running = dexflow_runtime::control::request(
+            &graph_name,
+            dexflow_runtime::control::command::LIST,
+            "",
+            Duration::from_millis(500),
+        )
+        .map(|r| {
+            r.nodes[..r.count as usize]
+                .iter()
+                .filter(|n| n.state == dexflow_runtime::control::supervised_state::RUNNING)
+                .count()
+        })
+        .unwrap_or(0);
+        if running >= expected || std::time::Instant::now() > ready_by {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let stop = &dexflow_runtime::node_main::STOP;
+    let report = if supervisor.is_finished() {
+        None
+    } else {
+        let r = replay::play(
+            file,
+            &g,
+            &replaced,
+            &replay::ReplayOptions {
+                speed,
+                step,
+                keep_stamps,
+            },
+            stop,
+        );
+        // Let the last samples travel through the graph before it stops.
+        std::thread::sleep(Duration::from_millis(500));
+        Some(r)
+    };
+    stop.store(true, Ordering::SeqCst);
+    let run = supervisor
+        .join()
+        .map_err(|_| anyhow::anyhow!("the supervisor thread panicked"))?;
+    let s = run?;
+    if summary {
+        inspect::print_summary(&s);
+    }
+    let Some(report) = report else {
+        bail!("the graph stopped before the replay began");
+    };
+    let report = report.map_err(anyhow::Error::msg)?;
+    for (stream, n) in &report.published {
+        eprintln!("replay: {stream}: {n} samples published");
+    }
+    for (stream, (n, why)) in &report.undecodable {
+        eprintln!("replay: {stream}: {n} messages could not be decoded: {why}");
+    }
+    if let Some(t) = &report.truncated {
+        eprintln!("replay: the recording ends early: {t}");
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 fn parse_duration(s: &str) -> Result<Duration, String> {
@@ -205,19 +417,52 @@ fn run(cli: Cli) -> Result<ExitCode> {
             host,
             duration,
             summary,
+            record,
+            no_record,
         } => {
-            let Ok(g) = load_checked(&file) else {
+            let Ok(mut g) = load_checked(&file) else {
                 bail!("`{}` has errors; nothing was started", file.display());
             };
+            set_recording(&mut g, record, no_record);
             let opts = dexflow_runtime::supervisor::RunOptions {
                 host,
                 duration,
                 node_exe: std::env::current_exe().context("cannot find the dexflow executable")?,
                 verbose: true,
+                exclude: Default::default(),
             };
             let s = dexflow_runtime::supervisor::run(&g, &opts)?;
             if summary {
                 inspect::print_summary(&s);
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Replay {
+            file,
+            graph,
+            nodes,
+            speed,
+            step,
+            keep_stamps,
+            record,
+            summary,
+        } => replay(
+            &file,
+            &graph,
+            nodes,
+            &speed,
+            step,
+            keep_stamps,
+            record,
+            summary,
+        ),
+        Cmd::Mcap { what } => {
+            let mut out = std::io::stdout().lock();
+            match what {
+                McapCmd::Info { file } => mcap_tools::info(&file, &mut out)?,
+                McapCmd::Recover { input, output } => {
+                    mcap_tools::recover(&input, &output, &mut out)?;
+                }
             }
             Ok(ExitCode::SUCCESS)
         }
@@ -228,6 +473,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let launch: dexflow_runtime::launch::NodeLaunch = serde_json::from_str(&text)
                 .context("DEXFLOW_NODE_LAUNCH is not a node launch description")?;
             let kind = launch.operator.clone();
+            if kind == dexflow_runtime::record::recorder::RECORDER_KIND {
+                let code = dexflow_runtime::record::recorder::run(launch);
+                return Ok(ExitCode::from(code.clamp(0, 255) as u8));
+            }
             match dexflow_operators::run_node(launch) {
                 Some(code) => Ok(ExitCode::from(code.clamp(0, 255) as u8)),
                 None => bail!("unknown operator kind `{kind}`"),
@@ -266,6 +515,17 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 "{}",
                 serde_json::to_string_pretty(&inspect::layouts_json())?
             );
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Schema {
+            what: SchemaCmd::Proto { write },
+        } => {
+            let text = dexflow_runtime::record::proto::proto_text();
+            match write {
+                Some(path) => std::fs::write(&path, text)
+                    .with_context(|| format!("cannot write {}", path.display()))?,
+                None => print!("{text}"),
+            }
             Ok(ExitCode::SUCCESS)
         }
     }

@@ -42,3 +42,16 @@ fn layouts_json_lists_every_message_type() {
         assert!(names.contains(&t), "{t} missing from {names:?}");
     }
 }
+
+/// `schemas/proto/dexflow.proto` is generated from the descriptor that goes into recordings.
+#[test]
+fn committed_proto_matches_the_descriptor() {
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../schemas/proto/dexflow.proto");
+    let committed =
+        std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    assert!(
+        committed == dexflow_runtime::record::proto::proto_text(),
+        "schemas/proto/dexflow.proto is out of date; regenerate it with\n  cargo run -p dexflow -- schema proto --write schemas/proto/dexflow.proto"
+    );
+}
