@@ -6,6 +6,8 @@
 # with `capture.rokoko_udp` (gloves) and the T265 / L515 drivers. To replay a DexCap recording,
 # use `capture.dexcap_recording` (see graphs/dexcap_replay_folder.yaml).
 #   dexflow run graphs/dexcap_capture.yaml --for 10s --summary
+# Every stream is recorded to recordings/dexcap-capture-<UTC time>.mcap (see `record:` below);
+# `dexflow mcap info FILE` describes a recording, and Foxglove or Rerun open it as it is.
 graph: dexcap-capture
 hosts: { nuc: {} }
 nodes:
@@ -38,3 +40,8 @@ nodes:
       table_plane: [0.0, 0.766044, 0.642788, 0.55]
       width: 1280
       height: 720
+record:
+  path: recordings/{graph}-{time}.mcap
+  # RGB-D at 60 Hz is ~220 MB/s raw; lz4 keeps up on one core where zstd does not.
+  compression: lz4
+  chunk_kib: 4096

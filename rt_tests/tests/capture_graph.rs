@@ -14,7 +14,12 @@ const LONG: Duration = Duration::from_secs(120);
 #[test]
 fn every_stream_of_the_capture_graph_arrives_at_its_rate() {
     let p = prefix("capture");
-    let run = Running::start(&p, "graphs/dexcap_capture.yaml", &["--summary"]);
+    let run = Running::start(
+        &p,
+        "graphs/dexcap_capture.yaml",
+        // Rates only; recording is tested in `recording.rs`.
+        &["--summary", "--no-record"],
+    );
     wait_for(LONG, "all nodes running", || {
         ps(&p, "dexcap-capture").filter(|r| r.len() == 3 && r.iter().all(|n| n.2 == "running"))
     });

@@ -316,9 +316,36 @@ fn every_graph_in_graphs_checks_and_runs() {
         let p = prefix(&format!("ex{}", g.file_stem().unwrap().to_string_lossy()));
         let out = dexflow_cmd(&p, &["check", g.to_str().unwrap()], LONG);
         assert!(out.status.success(), "{}: {}", g.display(), text(&out));
-        let out = dexflow_cmd(&p, &["run", g.to_str().unwrap(), "--for", "2s"], LONG);
+        // Recorded to a temporary file (not the graph's own `record.path`), which must be a
+        // complete recording.
+        let rec = std::env::temp_dir().join(format!(
+            "dexflow-ex-{}-{}.mcap",
+            std::process::id(),
+            g.file_stem().unwrap().to_string_lossy()
+        ));
+        let _ = std::fs::remove_file(&rec);
+        let out = dexflow_cmd(
+            &p,
+            &[
+                "run",
+                g.to_str().unwrap(),
+                "--for",
+                "2s",
+                "--record",
+                rec.to_str().unwrap(),
+            ],
+            LONG,
+        );
         assert!(out.status.success(), "{}: {}", g.display(), text(&out));
         assert_eq!(leftovers(&p), Vec::<String>::new(), "{}", g.display());
+        let info = dexflow_cmd(&p, &["mcap", "info", rec.to_str().unwrap()], LONG);
+        assert!(
+            info.status.success() && text(&info).contains("status:       complete"),
+            "{}: {}",
+            g.display(),
+            text(&info)
+        );
+        let _ = std::fs::remove_file(&rec);
     }
 }
 

@@ -319,14 +319,37 @@ fn hostname() -> String {
         .unwrap_or_else(|_| "unknown".into())
 }
 
+/// A file that counts the bytes written to it (split sizes are sizes on disk).
+struct Counted {
+    file: File,
+    written: Arc<std::sync::atomic::AtomicU64>,
+}
+
+impl std::io::Write for Counted {
+    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+        let n = self.file.write(b)?;
+        self.written.fetch_add(n as u64, Ordering::Relaxed);
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
+}
+
+impl std::io::Seek for Counted {
+    fn seek(&mut self, pos: std::io::SeekFrom) -> std::io::Result<u64> {
+        self.file.seek(pos)
+    }
+}
+
 /// One open MCAP file.
 struct OpenFile {
-    writer: mcap::Writer<BufWriter<File>>,
+    writer: mcap::Writer<BufWriter<Counted>>,
+    on_disk: Arc<std::sync::atomic::AtomicU64>,
     path: PathBuf,
     channels: HashMap<(usize, Role), u16>,
     status_channel: u16,
     first_log: Option<u64>,
-    bytes: u64,
     /// Counts at the moment the file was opened (its drops are the difference).
     counts_at_open: Vec<StreamCounts>,
 }
@@ -377,7 +400,11 @@ impl Recording<'_> {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| mcap_err(dir, e))?;
         }
-        let file = File::create(&path).map_err(|e| mcap_err(&path, e))?;
+        let on_disk = Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let file = Counted {
+            file: File::create(&path).map_err(|e| mcap_err(&path, e))?,
+            written: on_disk.clone(),
+        };
         let compression = match spec.compression {
             CompressionSpec::Zstd => Some(mcap::Compression::Zstd),
             CompressionSpec::Lz4 => Some(mcap::Compression::Lz4),
@@ -469,18 +496,18 @@ impl Recording<'_> {
         self.files.push(path.clone());
         Ok(OpenFile {
             writer,
+            on_disk,
             path,
             channels,
             status_channel,
             first_log: None,
-            bytes: 0,
             counts_at_open: counts.to_vec(),
         })
     }
 
     fn attach(
         &self,
-        writer: &mut mcap::Writer<BufWriter<File>>,
+        writer: &mut mcap::Writer<BufWriter<Counted>>,
         path: &Path,
     ) -> Result<(), String> {
         let graph_file = Path::new(&self.config.graph_file);
@@ -559,7 +586,11 @@ impl Recording<'_> {
         w.finish().map_err(|e| mcap_err(&path, e))?;
         let mut inner = f.writer.into_inner();
         std::io::Write::flush(&mut inner).map_err(|e| mcap_err(&path, e))?;
-        inner.get_ref().sync_all().map_err(|e| mcap_err(&path, e))?;
+        inner
+            .get_ref()
+            .file
+            .sync_all()
+            .map_err(|e| mcap_err(&path, e))?;
         Ok(())
     }
 
@@ -639,7 +670,8 @@ fn write_loop(
                 let log = sample.header().capture_ns;
                 // Split between samples, never inside one (an RGB-D frame's colour and depth stay
                 // together), so no message is lost or repeated at a seam.
-                let full = max_bytes.is_some_and(|m| file.bytes >= m)
+                // Sizes on disk (compressed), to within the chunk being filled.
+                let full = max_bytes.is_some_and(|m| file.on_disk.load(Ordering::Relaxed) >= m)
                     || max_ns.is_some_and(|m| {
                         file.first_log.is_some_and(|f| log.saturating_sub(f) >= m)
                     });
@@ -667,7 +699,6 @@ fn write_loop(
                             &e.data,
                         )
                         .map_err(|err| mcap_err(&file.path, err))?;
-                    file.bytes += e.data.len() as u64;
                 }
                 file.first_log.get_or_insert(log);
                 queued.fetch_sub(size, Ordering::Relaxed);

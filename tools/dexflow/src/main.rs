@@ -1,5 +1,6 @@
 //! `dexflow`: check, run and inspect dataflow graphs.
 
+mod bench_record;
 mod inspect;
 mod mcap_tools;
 
@@ -78,6 +79,11 @@ enum Cmd {
         /// Print per-node figures at the end.
         #[arg(long)]
         summary: bool,
+    },
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCmd,
     },
     /// Inspect and repair MCAP recordings.
     Mcap {
@@ -158,6 +164,29 @@ enum SchemaCmd {
         /// Write it to this file instead of printing it.
         #[arg(long)]
         write: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCmd {
+    /// The recorder against the disk's raw write speed, its drops and memory, and its effect on
+    /// a periodic node's jitter (the graph run with and without recording).
+    Record {
+        /// The graph.
+        #[arg(default_value = "graphs/dexcap_capture.yaml")]
+        graph: PathBuf,
+        /// Length of each run.
+        #[arg(long = "for", value_parser = parse_duration, default_value = "10m")]
+        duration: Duration,
+        /// An empty folder for the recording and the disk test.
+        #[arg(long, default_value = "recordings/bench")]
+        dir: PathBuf,
+        /// The periodic node whose jitter is compared.
+        #[arg(long, default_value = "down")]
+        loop_node: String,
+        /// Keep the recorded files.
+        #[arg(long)]
+        keep: bool,
     },
 }
 
@@ -456,6 +485,29 @@ fn run(cli: Cli) -> Result<ExitCode> {
             record,
             summary,
         ),
+        Cmd::Bench {
+            what:
+                BenchCmd::Record {
+                    graph,
+                    duration,
+                    dir,
+                    loop_node,
+                    keep,
+                },
+        } => {
+            let Ok(g) = load_checked(&graph) else {
+                bail!("`{}` has errors", graph.display());
+            };
+            bench_record::run(bench_record::Options {
+                graph: g,
+                duration,
+                dir,
+                loop_node,
+                keep,
+                node_exe: std::env::current_exe().context("cannot find the dexflow executable")?,
+            })?;
+            Ok(ExitCode::SUCCESS)
+        }
         Cmd::Mcap { what } => {
             let mut out = std::io::stdout().lock();
             match what {

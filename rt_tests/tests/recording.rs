@@ -1,0 +1,512 @@
+//! The recorder, replay and the independent checks, on the capture graph as real processes.
+//!
+//! Every check counts: sequence numbers with no gaps (or gaps the recorder counted), the same
+//! samples in the recording and in its replay, bytes lost to a SIGKILL against the chunk size.
+//! The Python checks (`mcap`, `rerun-sdk`, `protobuf` from PyPI) are installed by
+//! `tools/setup.sh`, which `tools/test.sh` runs first; without them these tests fail and say so.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+use dexflow_rt_tests::*;
+use dexflow_runtime::record::codec::{Decoder, Kind, Role, Sample};
+use dexflow_runtime::record::replay::McapStream;
+use mcap::records::Record;
+
+const LONG: Duration = Duration::from_secs(180);
+
+/// The capture graph at a small image size, recording with `record` (YAML lines under
+/// `record:`).
+fn capture_graph(name: &str, record: &str) -> PathBuf {
+    let text = format!(
+        r#"graph: {name}
+nodes:
+  rig:
+    operator: capture.sim_rig
+    rate_hz: 60
+    config: {{ seed: 7, width: 160, height: 90, depth_every: 2 }}
+  down:
+    operator: transform.resample
+    rate_hz: 20
+    inputs:
+      chest: rig/chest
+      left_wrist: rig/left_wrist
+      right_wrist: rig/right_wrist
+      left_hand: rig/left_hand
+      right_hand: rig/right_hand
+      rgbd: rig/rgbd
+    config: {{ delay_ms: 40, max_gap_ms: 60, width: 160, height: 90 }}
+  cloud:
+    operator: transform.pointcloud
+    inputs:
+      rgbd: down/rgbd
+      chest: {{ from: down/chest, trigger: false }}
+    config: {{ points: 500, max_depth_m: 1.0, table_plane: [0.0, 0.766044, 0.642788, 0.55], width: 160, height: 90 }}
+record:
+{record}
+"#
+    );
+    graph_file(name, &text)
+}
+
+fn out_dir(test: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("dexflow-rec-{}-{test}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Everything dexflow needs from a recording: decoded samples per stream, metadata, attachment
+/// names, and whether it read to the end.
+#[derive(Default)]
+struct Read {
+    samples: BTreeMap<String, Vec<Sample>>,
+    metadata: BTreeMap<String, BTreeMap<String, String>>,
+    attachments: Vec<String>,
+    error: Option<String>,
+}
+
+fn read(path: &Path) -> Read {
+    let mut r = Read::default();
+    let mut channels: BTreeMap<u16, (String, Kind, Role)> = BTreeMap::new();
+    let mut decoders: BTreeMap<String, Decoder> = BTreeMap::new();
+    let mut s = McapStream::open(path).unwrap();
+    let mut failure = None;
+    loop {
+        let more = s.next(&mut |rec| match rec {
+            Record::Channel(c) => {
+                let m = &c.metadata;
+                if let (Some(st), Some(k), Some(role)) = (
+                    m.get("dexflow.stream"),
+                    m.get("dexflow.type").and_then(|t| Kind::of_type_name(t)),
+                    m.get("dexflow.role").and_then(|x| Role::parse(x)),
+                ) {
+                    channels.insert(c.id, (st.clone(), k, role));
+                }
+            }
+            Record::Message { header, data } => {
+                if let Some((st, k, role)) = channels.get(&header.channel_id) {
+                    let d = decoders
+                        .entry(st.clone())
+                        .or_insert_with(|| Decoder::new(*k));
+                    match d.push(*role, &data) {
+                        Ok(Some(x)) => r.samples.entry(st.clone()).or_default().push(x),
+                        Ok(None) => {}
+                        Err(e) => failure = Some(format!("{st}: {e}")),
+                    }
+                }
+            }
+            Record::Metadata(m) => {
+                r.metadata.insert(m.name.clone(), m.metadata.clone());
+            }
+            Record::Attachment { header, .. } => r.attachments.push(header.name.clone()),
+            _ => {}
+        });
+        match more {
+            Ok(true) => {}
+            Ok(false) => break,
+            Err(e) => {
+                r.error = Some(e);
+                break;
+            }
+        }
+    }
+    assert_eq!(
+        failure,
+        None,
+        "{}: a message did not decode",
+        path.display()
+    );
+    r
+}
+
+fn python(script: &str, args: &[&str]) -> std::process::Output {
+    let out = Command::new("python3")
+        .arg(workspace().join(script))
+        .args(args)
+        .env("CI", "1")
+        .output()
+        .expect("python3");
+    let t = text(&out);
+    assert!(
+        !t.contains("ModuleNotFoundError"),
+        "{script}: a Python package is missing; run tools/setup.sh\n{t}"
+    );
+    out
+}
+
+fn seqs(samples: &[Sample]) -> Vec<u64> {
+    samples.iter().map(|s| s.header().seq).collect()
+}
+
+/// The sequence numbers of a stream have no gap and no repeat.
+fn contiguous(name: &str, s: &[u64]) {
+    for w in s.windows(2) {
+        assert_eq!(w[1], w[0] + 1, "{name}: sequence {} follows {}", w[1], w[0]);
+    }
+}
+
+#[test]
+fn a_recording_holds_every_sample_and_opens_in_the_independent_tools() {
+    let p = prefix("record");
+    let dir = out_dir("all");
+    let file = dir.join("capture.mcap");
+    let g = capture_graph(
+        "rec-all",
+        &format!(
+            "  path: {}\n  compression: lz4\n  chunk_kib: 256",
+            file.display()
+        ),
+    );
+    let out = dexflow_cmd(&p, &["run", g.to_str().unwrap(), "--for", "4s"], LONG);
+    assert!(out.status.success(), "{}", text(&out));
+    let log = text(&out);
+    assert!(log.contains("recorder: no sample was dropped"), "{log}");
+    let r = read(&file);
+    assert_eq!(r.error, None);
+    // Every stream of every node is there, with sequence numbers that have no gap.
+    let expected: BTreeSet<&str> = [
+        "rig/chest",
+        "rig/left_wrist",
+        "rig/right_wrist",
+        "rig/left_hand",
+        "rig/right_hand",
+        "rig/rgbd",
+        "down/chest",
+        "down/left_wrist",
+        "down/right_wrist",
+        "down/left_hand",
+        "down/right_hand",
+        "down/rgbd",
+        "down/skew",
+        "cloud/points",
+    ]
+    .into_iter()
+    .collect();
+    assert_eq!(
+        r.samples
+            .keys()
+            .map(String::as_str)
+            .collect::<BTreeSet<_>>(),
+        expected
+    );
+    let counts = &r.metadata["dexflow.counts"];
+    for (stream, samples) in &r.samples {
+        assert!(samples.len() >= 5, "{stream}: {} samples", samples.len());
+        contiguous(stream, &seqs(samples));
+        assert_eq!(
+            counts[&format!("{stream}/written")],
+            samples.len().to_string(),
+            "{stream}: the recorder's count"
+        );
+    }
+    // Frames with depth every other frame, clouds of the configured size, as published.
+    let frames = &r.samples["rig/rgbd"];
+    let with_depth = frames
+        .iter()
+        .filter(|s| matches!(s, Sample::Rgbd(h, b) if h.has_depth == 1 && b.len() == 160 * 90 * 5))
+        .count();
+    assert!(with_depth * 2 >= frames.len() - 1 && with_depth * 2 <= frames.len() + 1);
+    assert!(
+        r.samples["cloud/points"]
+            .iter()
+            .all(|s| matches!(s, Sample::PointCloud(h, p) if h.count == 500 && p.len() == 500))
+    );
+    // Metadata and attachments.
+    let m = &r.metadata["dexflow"];
+    for k in ["graph", "host", "dexflow_version", "start_time", "start_ns"] {
+        assert!(m.contains_key(k), "metadata `dexflow` has no `{k}`: {m:?}");
+    }
+    assert_eq!(m["graph"], "rec-all");
+    assert_eq!(r.metadata["dexflow.drops"]["total"], "0");
+    assert!(
+        r.attachments.contains(&"rec-all.yaml".to_owned()),
+        "{:?}",
+        r.attachments
+    );
+    assert!(
+        r.attachments.contains(&"calibration.json".to_owned()),
+        "{:?}",
+        r.attachments
+    );
+
+    // `dexflow mcap info` lists every channel with its count and the drops.
+    let info = dexflow_cmd(&p, &["mcap", "info", file.to_str().unwrap()], LONG);
+    let info_text = String::from_utf8_lossy(&info.stdout).to_string();
+    assert!(info.status.success(), "{}", text(&info));
+    assert!(info_text.contains("complete"), "{info_text}");
+    let row = |topic: &str| {
+        info_text
+            .lines()
+            .find(|l| l.split_whitespace().next() == Some(topic))
+            .unwrap_or_else(|| panic!("no row for {topic}:\n{info_text}"))
+            .to_owned()
+    };
+    let chest = row("/rec-all/rig/chest");
+    assert!(
+        chest
+            .split_whitespace()
+            .any(|w| w == r.samples["rig/chest"].len().to_string()),
+        "{chest}"
+    );
+    assert!(row("/rec-all/rig/rgbd/depth").contains("foxglove.RawImage"));
+
+    // The independent checks.
+    let out = python("tools/python/run_check_mcap.py", &[file.to_str().unwrap()]);
+    assert!(
+        out.status.success() && text(&out).starts_with("OK"),
+        "{}",
+        text(&out)
+    );
+    let out = python("tools/python/decode_mcap.py", &[file.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", text(&out));
+    let out = python(
+        "tools/python/check_rerun.py",
+        &[
+            file.to_str().unwrap(),
+            "--expect",
+            "pose=rig/chest",
+            "--expect",
+            "pose=rig/left_hand",
+            "--expect",
+            "image=rig/rgbd/color",
+            "--expect",
+            "depth=rig/rgbd/depth",
+            "--expect",
+            "pinhole=rig/rgbd/calibration",
+            "--expect",
+            "points=cloud/points",
+        ],
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    assert_eq!(leftovers(&p), Vec::<String>::new());
+}
+
+#[test]
+fn split_files_keep_every_message_exactly_once() {
+    let p = prefix("split");
+    let dir = out_dir("split");
+    let g = capture_graph(
+        "rec-split",
+        &format!(
+            "  path: {}\n  compression: zstd\n  chunk_kib: 64\n  split: {{ max_mb: 0.5 }}",
+            dir.join("part.mcap").display()
+        ),
+    );
+    let out = dexflow_cmd(&p, &["run", g.to_str().unwrap(), "--for", "3s"], LONG);
+    assert!(out.status.success(), "{}", text(&out));
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .collect();
+    files.sort();
+    assert!(files.len() >= 3, "{files:?}\n{}", text(&out));
+    assert!(files[0].to_string_lossy().ends_with("part_000.mcap"));
+    let mut all: BTreeMap<String, Vec<u64>> = BTreeMap::new();
+    for (i, f) in files.iter().enumerate() {
+        let out = python("tools/python/run_check_mcap.py", &[f.to_str().unwrap()]);
+        assert!(out.status.success(), "{}: {}", f.display(), text(&out));
+        let r = read(f);
+        assert_eq!(r.error, None);
+        let split = &r.metadata["dexflow.split"];
+        assert_eq!(split["index"], i.to_string());
+        if i > 0 {
+            assert_eq!(
+                split["previous"],
+                files[i - 1].file_name().unwrap().to_string_lossy()
+            );
+        }
+        for (stream, samples) in r.samples {
+            all.entry(stream).or_default().extend(seqs(&samples));
+        }
+    }
+    // Across the seams: no gap, no repeat.
+    for (stream, s) in &all {
+        contiguous(stream, s);
+    }
+    assert_eq!(all.len(), 14);
+    assert_eq!(leftovers(&p), Vec::<String>::new());
+}
+
+#[test]
+fn a_killed_recorder_loses_at_most_its_last_chunk_and_is_restarted() {
+    let p = prefix("kill");
+    let dir = out_dir("kill");
+    let file = dir.join("k.mcap");
+    let chunk_kib = 128;
+    let g = capture_graph(
+        "rec-kill",
+        &format!(
+            "  path: {}\n  compression: zstd\n  chunk_kib: {chunk_kib}\n  flush_ms: 200",
+            file.display()
+        ),
+    );
+    let run = Running::start(&p, g.to_str().unwrap(), &[]);
+    let recorder = wait_for(LONG, "the recorder running", || {
+        ps(&p, "rec-kill")?
+            .into_iter()
+            .find(|n| n.0 == "recorder" && n.2 == "running")
+    });
+    // Let it write a few chunks, then kill it the hard way.
+    wait_for(LONG, "a few chunks on disk", || {
+        (std::fs::metadata(&file).ok()?.len() > 4 * chunk_kib * 1024).then_some(())
+    });
+    // SAFETY: signalling a process of this test's graph.
+    unsafe { libc::kill(recorder.1 as libc::pid_t, libc::SIGKILL) };
+    // The supervisor restarts it; the new recorder writes a new file beside the old one.
+    let second = dir.join("k.1.mcap");
+    wait_for(LONG, "the restarted recorder's file", || {
+        ps(&p, "rec-kill")?
+            .into_iter()
+            .find(|n| n.0 == "recorder" && n.2 == "running" && n.1 != recorder.1)
+            .filter(|_| second.exists())
+    });
+    std::thread::sleep(Duration::from_secs(1));
+    let out = run.interrupt(LONG);
+    assert!(out.status.success(), "{}", text(&out));
+
+    // The killed file: truncated, reported as such, and repaired.
+    let info = dexflow_cmd(&p, &["mcap", "info", file.to_str().unwrap()], LONG);
+    let info_text = text(&info);
+    assert!(info_text.contains("TRUNCATED"), "{info_text}");
+    assert!(info_text.contains("dexflow mcap recover"), "{info_text}");
+    let fixed = dir.join("k.recovered.mcap");
+    let rec = dexflow_cmd(
+        &p,
+        &[
+            "mcap",
+            "recover",
+            file.to_str().unwrap(),
+            fixed.to_str().unwrap(),
+        ],
+        LONG,
+    );
+    assert!(rec.status.success(), "{}", text(&rec));
+    let out = python("tools/python/run_check_mcap.py", &[fixed.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", text(&out));
+    // What was lost is the unfinished tail: at most one chunk (plus the records around it).
+    let size = std::fs::metadata(&file).unwrap().len();
+    let r = read(&fixed);
+    let kept: usize = r.samples.values().map(Vec::len).sum();
+    assert!(kept > 0);
+    // `unreadable:   53 B at the end: ...` or `unreadable:   1.2 KiB (1234 bytes) at the end`.
+    let unreadable = text(&rec)
+        .lines()
+        .find_map(|l| {
+            let rest = l.trim().strip_prefix("unreadable:")?.trim();
+            match rest.split_once(" bytes)") {
+                Some((head, _)) => head.rsplit('(').next()?.trim().parse::<u64>().ok(),
+                None => rest.split_whitespace().next()?.parse::<u64>().ok(),
+            }
+        })
+        .unwrap_or_else(|| panic!("no unreadable-bytes figure in:\n{}", text(&rec)));
+    assert!(
+        unreadable <= chunk_kib * 1024 + 64 * 1024,
+        "{unreadable} bytes of {size} lost, more than one {chunk_kib} KiB chunk"
+    );
+    for (stream, samples) in &r.samples {
+        contiguous(stream, &seqs(samples));
+    }
+    // The second file is complete and goes on where the first stopped (later samples).
+    let r2 = read(&second);
+    assert_eq!(r2.error, None);
+    let last = r.samples["rig/chest"].last().unwrap().header().seq;
+    let first = r2.samples["rig/chest"][0].header().seq;
+    assert!(first > last, "{first} after {last}");
+    assert_eq!(leftovers(&p), Vec::<String>::new());
+}
+
+#[test]
+fn a_replay_drives_the_graph_with_the_recorded_samples() {
+    let p = prefix("replay");
+    let dir = out_dir("replay");
+    let original = dir.join("original.mcap");
+    let g = capture_graph("rec-replay", &format!("  path: {}", original.display()));
+    let out = dexflow_cmd(&p, &["run", g.to_str().unwrap(), "--for", "3s"], LONG);
+    assert!(out.status.success(), "{}", text(&out));
+    let again = dir.join("replayed.mcap");
+    let out = dexflow_cmd(
+        &p,
+        &[
+            "replay",
+            original.to_str().unwrap(),
+            "--graph",
+            g.to_str().unwrap(),
+            "--record",
+            again.to_str().unwrap(),
+        ],
+        LONG,
+    );
+    let log = text(&out);
+    assert!(out.status.success(), "{log}");
+    assert!(log.contains("stands in for `rig`"), "{log}");
+    let (a, b) = (read(&original), read(&again));
+    // The replayed rig streams are the recorded samples, field for field, moved in time by one
+    // shift; the publish stamp is the replay's own.
+    let rig = |r: &Read| {
+        r.samples
+            .iter()
+            .filter(|(k, _)| k.starts_with("rig/"))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect::<BTreeMap<_, _>>()
+    };
+    let (ra, rb) = (rig(&a), rig(&b));
+    assert_eq!(ra.keys().collect::<Vec<_>>(), rb.keys().collect::<Vec<_>>());
+    let shift = rb["rig/chest"][0].header().capture_ns as i128
+        - ra["rig/chest"][0].header().capture_ns as i128;
+    let unshift = |s: &Sample| {
+        let mut s = s.clone();
+        let m = |t: u64| {
+            if t == 0 {
+                0
+            } else {
+                (t as i128 - shift) as u64
+            }
+        };
+        if let Sample::Rgbd(h, _) = &mut s {
+            h.depth_capture_ns = m(h.depth_capture_ns);
+        }
+        let h = s.header_mut();
+        h.capture_ns = m(h.capture_ns);
+        h.origin_ns = m(h.origin_ns);
+        h.publish_ns = 0;
+        s
+    };
+    let publish0 = |s: &Sample| {
+        let mut s = s.clone();
+        s.header_mut().publish_ns = 0;
+        s
+    };
+    for (stream, replayed) in &rb {
+        let recorded = &ra[stream];
+        assert!(
+            replayed.len() >= recorded.len() - 1,
+            "{stream}: {} of {}",
+            replayed.len(),
+            recorded.len()
+        );
+        for r in replayed {
+            let seq = r.header().seq;
+            let o = recorded
+                .iter()
+                .find(|o| o.header().seq == seq)
+                .unwrap_or_else(|| panic!("{stream}: replayed seq {seq} was not recorded"));
+            assert!(
+                unshift(r) == publish0(o),
+                "{stream} seq {seq} differs from the recording"
+            );
+        }
+    }
+    // The rest of the graph ran on them.
+    for s in ["down/chest", "down/rgbd", "down/skew", "cloud/points"] {
+        assert!(
+            b.samples.get(s).is_some_and(|v| v.len() >= 10),
+            "{s}: {:?}",
+            b.samples.get(s).map(Vec::len)
+        );
+    }
+    assert_eq!(leftovers(&p), Vec::<String>::new());
+}
