@@ -510,3 +510,69 @@ fn a_replay_drives_the_graph_with_the_recorded_samples() {
     }
     assert_eq!(leftovers(&p), Vec::<String>::new());
 }
+
+/// A recorder that stops taking samples (SIGSTOP) never holds a publisher up: the graph goes on
+/// delivering every sample downstream, and the recorder counts what it missed as `lost`, equal
+/// to the gaps in what it wrote.
+#[test]
+fn a_stalled_recorder_never_holds_up_the_graph_and_counts_what_it_missed() {
+    let p = prefix("stall");
+    let dir = out_dir("stall");
+    let file = dir.join("s.mcap");
+    let g = capture_graph("rec-stall", &format!("  path: {}", file.display()));
+    let run = Running::start(&p, g.to_str().unwrap(), &["--summary"]);
+    let recorder = wait_for(LONG, "the recorder running", || {
+        ps(&p, "rec-stall")?
+            .into_iter()
+            .find(|n| n.0 == "recorder" && n.2 == "running")
+    });
+    std::thread::sleep(Duration::from_secs(1));
+    // SAFETY: signalling a process of this test's graph.
+    unsafe { libc::kill(recorder.1 as libc::pid_t, libc::SIGSTOP) };
+    std::thread::sleep(Duration::from_secs(2));
+    // SAFETY: as above.
+    unsafe { libc::kill(recorder.1 as libc::pid_t, libc::SIGCONT) };
+    std::thread::sleep(Duration::from_secs(1));
+    let out = run.interrupt(LONG);
+    let log = text(&out);
+    assert!(out.status.success(), "{log}");
+    // Downstream of the rig, nothing was missed while the recorder stood still: the resampler
+    // received every pose (no sequence gap: DROPPED 0) and no deadline was missed.
+    let row = |name: &str| {
+        log.lines()
+            .find(|l| l.split_whitespace().next() == Some(name))
+            .unwrap_or_else(|| panic!("no `{name}` row:\n{log}"))
+            .split_whitespace()
+            .map(str::to_owned)
+            .collect::<Vec<_>>()
+    };
+    // INPUT RECEIVED SUPERSEDED DROPPED MISSES ...
+    for input in ["down.chest", "down.left_hand", "cloud.rgbd"] {
+        let r = row(input);
+        assert_eq!(
+            r[3], "0",
+            "{input} dropped samples while the recorder was stopped:\n{log}"
+        );
+        assert_eq!(
+            r[4], "0",
+            "{input} missed deadlines while the recorder was stopped:\n{log}"
+        );
+    }
+    // The recorder saw the gap: every stream that published during the stall has lost samples,
+    // and the count equals the gaps in the file's sequence numbers.
+    let r = read(&file);
+    let counts = &r.metadata["dexflow.counts"];
+    let chest = seqs(&r.samples["rig/chest"]);
+    let gaps: u64 = chest.windows(2).map(|w| w[1] - w[0] - 1).sum();
+    assert!(
+        gaps >= 60,
+        "a 2 s stall at 60 Hz left {gaps} missing samples"
+    );
+    assert_eq!(counts["rig/chest/lost"], gaps.to_string());
+    assert_eq!(
+        r.metadata["dexflow.drops"]["/rec-stall/rig/chest"],
+        gaps.to_string()
+    );
+    assert!(log.contains("`rig/chest` lost"), "{log}");
+    assert_eq!(leftovers(&p), Vec::<String>::new());
+}

@@ -1343,3 +1343,55 @@ fn deep_nesting_through_check() {
         render_diagnostics(&e)
     );
 }
+
+#[test]
+fn record_section_names_real_streams_and_sane_sizes() {
+    expect(
+        &[
+            "graph: g",
+            "nodes:",
+            "  a: { operator: source.counter, rate_hz: 1 }",
+            "  recorder: { operator: source.counter, rate_hz: 1 }",
+            "record:",
+            "  streams: [a/count, a/nosuch, b/*, nonsense]",
+            "  attachments: [no-such-file.urdf]",
+            "  chunk_kib: 1",
+            "  split: { max_mb: -1 }",
+        ],
+        &[
+            (
+                4,
+                3,
+                "node id `recorder` is taken by the recorder of `record:`",
+            ),
+            (6, 22, "`a/nosuch`: node `a` has no such output"),
+            (6, 32, "`b/*`: there is no node `b`"),
+            (6, 37, "`nonsense` is not a stream"),
+            (7, 17, "attachment `no-such-file.urdf` does not exist"),
+            (8, 14, "`record.chunk_kib` is out of range"),
+            (9, 20, "`record.split.max_mb` is out of range"),
+        ],
+    );
+    // A typo in a field is the loader's error, with its position.
+    let e = load_str(
+        Path::new("g.yaml"),
+        &text(&[
+            "graph: g",
+            "nodes:",
+            "  a: { operator: source.counter, rate_hz: 1 }",
+            "record: { compresion: lz4 }",
+        ]),
+    )
+    .unwrap_err();
+    assert_eq!(
+        summary(&e),
+        vec![(4, 11, "unknown field `compresion`".to_owned())]
+    );
+    let g = checked(&[
+        "graph: g",
+        "nodes:",
+        "  a: { operator: source.counter, rate_hz: 1 }",
+        "record: { streams: [a/*], compression: none }",
+    ]);
+    assert!(g.spec.record.as_ref().unwrap().records("a/count"));
+}

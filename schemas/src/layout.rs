@@ -135,6 +135,13 @@ pub fn layouts() -> Vec<TypeLayout> {
             observation_ns: "[u64; 4]",
             actions: "[[f32; 46]; 32]",
         }),
+        layout!(CorrectionEvent {
+            header: "dexflow.Header.v1",
+            kind: "u32",
+            targets: "u32",
+            source: "dexflow.FrameName.v1",
+            note: "dexflow.FrameName.v1",
+        }),
     ]
 }
 

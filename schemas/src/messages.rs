@@ -321,3 +321,46 @@ pub struct StreamSkew {
 
 stamped!(StreamSkew);
 impl Message for StreamSkew {}
+
+/// Kinds of [`CorrectionEvent`].
+pub mod correction_kind {
+    /// The human takes over (from here on the commands are the human's).
+    pub const START: u32 = 1;
+    /// The human hands back to the policy.
+    pub const END: u32 = 2;
+    /// A mark without a change of control (an annotation).
+    pub const MARK: u32 = 3;
+}
+
+/// What a correction takes over, as bits of [`CorrectionEvent::targets`].
+pub mod correction_target {
+    /// The left arm.
+    pub const LEFT_ARM: u32 = 1;
+    /// The right arm.
+    pub const RIGHT_ARM: u32 = 2;
+    /// The left hand.
+    pub const LEFT_HAND: u32 = 4;
+    /// The right hand.
+    pub const RIGHT_HAND: u32 = 8;
+}
+
+/// Human-in-the-loop correction: the human takes over from the policy, hands back, or marks a
+/// moment; recorded so the corrected segments can be told apart in the data.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("dexflow.CorrectionEvent.v1")]
+pub struct CorrectionEvent {
+    /// Sample header (`capture_ns`: when the human acted).
+    pub header: Header,
+    /// [`correction_kind`].
+    pub kind: u32,
+    /// [`correction_target`] bits.
+    pub targets: u32,
+    /// Who or what raised it (`pedal`, `keyboard`, an operator's name).
+    pub source: FrameName,
+    /// A short free-text note.
+    pub note: FrameName,
+}
+
+stamped!(CorrectionEvent);
+impl Message for CorrectionEvent {}

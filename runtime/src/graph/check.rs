@@ -551,8 +551,9 @@ impl<'g> Checker<'g> {
         let base = graph
             .file
             .parent()
+            .filter(|p| !p.as_os_str().is_empty())
             .map(Path::to_path_buf)
-            .unwrap_or_default();
+            .unwrap_or_else(|| PathBuf::from("."));
         for (i, a) in r.attachments.iter().enumerate() {
             if !base.join(a).is_file() {
                 self.error(

@@ -10,7 +10,7 @@
 //! | `RgbdFrame` | `<topic>/color`, `<topic>/depth`, `<topic>/calibration` | `foxglove.RawImage` (`rgb8`, `16UC1`), `foxglove.CameraCalibration` |
 //! | `PointCloud` | `<topic>` (x, y, z, red, green, blue as float32) | `foxglove.PointCloud` |
 //! | `RobotState`, `RobotCommand` | `<topic>` (arm and hand joints by name) | `foxglove.JointStates` |
-//! | `ActionChunk`, `StreamSkew` | `<topic>` | `dexflow.ActionChunk`, `dexflow.StreamSkew` |
+//! | `ActionChunk`, `StreamSkew`, `CorrectionEvent` | `<topic>` | `dexflow.ActionChunk`, `dexflow.StreamSkew`, `dexflow.CorrectionEvent` |
 //!
 //! The fields a Foxglove schema has no place for travel in an [`Extension`] after the Foxglove
 //! message (see [`super::proto`]), so [`Decoder`] rebuilds every sample bit for bit. The MCAP
@@ -48,11 +48,13 @@ pub enum Kind {
     ActionChunk,
     /// [`StreamSkew`].
     StreamSkew,
+    /// [`CorrectionEvent`].
+    CorrectionEvent,
 }
 
 impl Kind {
     /// Every kind.
-    pub const ALL: [Kind; 8] = [
+    pub const ALL: [Kind; 9] = [
         Kind::Pose,
         Kind::HandJoints,
         Kind::Rgbd,
@@ -61,6 +63,7 @@ impl Kind {
         Kind::RobotCommand,
         Kind::ActionChunk,
         Kind::StreamSkew,
+        Kind::CorrectionEvent,
     ];
 
     /// The runtime type name of the stream (what `dexflow topics` shows).
@@ -74,6 +77,7 @@ impl Kind {
             Kind::RobotCommand => message_type_name::<RobotCommand>(),
             Kind::ActionChunk => message_type_name::<ActionChunk>(),
             Kind::StreamSkew => message_type_name::<StreamSkew>(),
+            Kind::CorrectionEvent => message_type_name::<CorrectionEvent>(),
         }
     }
 
@@ -121,6 +125,7 @@ impl Kind {
             Kind::RobotState | Kind::RobotCommand => main(foxglove_schema::<fx::JointStates>()),
             Kind::ActionChunk => main(dexflow_schema("dexflow.ActionChunk")),
             Kind::StreamSkew => main(dexflow_schema("dexflow.StreamSkew")),
+            Kind::CorrectionEvent => main(dexflow_schema("dexflow.CorrectionEvent")),
         }
     }
 }
@@ -233,6 +238,8 @@ pub enum Sample {
     ActionChunk(Box<ActionChunk>),
     /// Stream skew.
     StreamSkew(Box<StreamSkew>),
+    /// Correction event.
+    CorrectionEvent(CorrectionEvent),
 }
 
 impl Sample {
@@ -247,6 +254,7 @@ impl Sample {
             Sample::RobotCommand(_) => Kind::RobotCommand,
             Sample::ActionChunk(_) => Kind::ActionChunk,
             Sample::StreamSkew(_) => Kind::StreamSkew,
+            Sample::CorrectionEvent(_) => Kind::CorrectionEvent,
         }
     }
 
@@ -261,6 +269,7 @@ impl Sample {
             Sample::RobotCommand(m) => &m.header,
             Sample::ActionChunk(m) => &m.header,
             Sample::StreamSkew(m) => &m.header,
+            Sample::CorrectionEvent(m) => &m.header,
         }
     }
 
@@ -275,6 +284,7 @@ impl Sample {
             Sample::RobotCommand(m) => &mut m.header,
             Sample::ActionChunk(m) => &mut m.header,
             Sample::StreamSkew(m) => &mut m.header,
+            Sample::CorrectionEvent(m) => &mut m.header,
         }
     }
 
@@ -645,6 +655,18 @@ pub fn encode(sample: &Sample, out: &mut Vec<Encoded>) {
             };
             out.push(encoded(Role::Main, h.capture_ns, h, m.encode_to_vec()));
         }
+        Sample::CorrectionEvent(c) => {
+            let h = &c.header;
+            let m = proto::CorrectionEvent {
+                header: Some(header_of(h)),
+                kind: c.kind,
+                targets: c.targets,
+                source: c.source.as_str().to_owned(),
+                note: c.note.as_str().to_owned(),
+                type_name: Kind::CorrectionEvent.type_name(),
+            };
+            out.push(encoded(Role::Main, h.capture_ns, h, m.encode_to_vec()));
+        }
     }
 }
 
@@ -739,7 +761,7 @@ impl Decoder {
             (_, Role::Tf | Role::Calibration) => Ok(None),
             (Kind::Pose, Role::Main) => {
                 let m: fx::PoseInFrame = parse("foxglove.PoseInFrame", data)?;
-                let e: Extension = parse("dexflow.Extension", data)?;
+                let e = self.extension(data)?;
                 let (position, orientation) = unpose(&m.pose);
                 Ok(Some(Sample::Pose(Pose {
                     header: header_from(e.header)?,
@@ -751,7 +773,7 @@ impl Decoder {
             }
             (Kind::HandJoints, Role::Main) => {
                 let m: fx::PosesInFrame = parse("foxglove.PosesInFrame", data)?;
-                let e: Extension = parse("dexflow.Extension", data)?;
+                let e = self.extension(data)?;
                 if m.poses.len() != HAND_JOINTS {
                     return Err(DecodeError::Invalid(format!(
                         "{} joint poses, expected {HAND_JOINTS}",
@@ -775,7 +797,7 @@ impl Decoder {
             }
             (Kind::Rgbd, Role::Color) => {
                 let m: fx::RawImage = parse("foxglove.RawImage", data)?;
-                let e: Extension = parse("dexflow.Extension", data)?;
+                let e = self.extension(data)?;
                 let info = e
                     .rgbd
                     .ok_or(DecodeError::Missing("the RGB-D fields (extension 1005)"))?;
@@ -797,7 +819,9 @@ impl Decoder {
                         cy: info.cy,
                     },
                 };
-                if m.data.len() != r.color_len() {
+                // In u64 and checked: a bogus size must not overflow (w * h * 3 can exceed u64::MAX).
+                let pixels = u64::from(m.width) * u64::from(m.height);
+                if pixels.checked_mul(3) != Some(m.data.len() as u64) {
                     return Err(DecodeError::Invalid(format!(
                         "colour image of {} bytes for {}x{} rgb8",
                         m.data.len(),
@@ -820,7 +844,7 @@ impl Decoder {
             }
             (Kind::Rgbd, Role::Depth) => {
                 let m: fx::RawImage = parse("foxglove.RawImage", data)?;
-                let e: Extension = parse("dexflow.Extension", data)?;
+                let e = self.extension(data)?;
                 let seq = header_from(e.header)?.seq;
                 let d = m.data.to_vec();
                 if let Some((r, bytes)) = self.colour.remove(&seq) {
@@ -832,7 +856,7 @@ impl Decoder {
             }
             (Kind::PointCloud, Role::Main) => {
                 let m: fx::PointCloud = parse("foxglove.PointCloud", data)?;
-                let e: Extension = parse("dexflow.Extension", data)?;
+                let e = self.extension(data)?;
                 if m.point_stride != 24 || !m.data.len().is_multiple_of(24) {
                     return Err(DecodeError::Invalid(format!(
                         "points of stride {} in {} bytes, expected dexflow's 24-byte points",
@@ -861,7 +885,7 @@ impl Decoder {
             }
             (Kind::RobotState, Role::Main) => {
                 let m: fx::JointStates = parse("foxglove.JointStates", data)?;
-                let e: Extension = parse("dexflow.Extension", data)?;
+                let e = self.extension(data)?;
                 let (pos, vel) = joints_of(&m)?;
                 let ee: [f64; 14] = array(&e.ee, "end-effector poses")?;
                 let n = ARM_JOINTS;
@@ -885,7 +909,7 @@ impl Decoder {
             }
             (Kind::RobotCommand, Role::Main) => {
                 let m: fx::JointStates = parse("foxglove.JointStates", data)?;
-                let e: Extension = parse("dexflow.Extension", data)?;
+                let e = self.extension(data)?;
                 let (pos, _) = joints_of(&m)?;
                 let ee: [f64; 14] = array(&e.ee, "end-effector targets")?;
                 let flags: [u32; 2] = array(&e.flags, "use_joints flags")?;
@@ -951,11 +975,46 @@ impl Decoder {
                     offset_ns: array(&m.offset_ns, "stream offsets")?,
                 }))))
             }
+            (Kind::CorrectionEvent, Role::Main) => {
+                let m: proto::CorrectionEvent = parse("dexflow.CorrectionEvent", data)?;
+                let want = self.kind.type_name();
+                if m.type_name != want {
+                    return Err(DecodeError::Invalid(format!(
+                        "type name `{}` where `{want}` was expected (a message cut short, or one of another stream)",
+                        m.type_name
+                    )));
+                }
+                Ok(Some(Sample::CorrectionEvent(CorrectionEvent {
+                    header: header_from(m.header)?,
+                    kind: m.kind,
+                    targets: m.targets,
+                    source: FrameName::new(&m.source),
+                    note: FrameName::new(&m.note),
+                })))
+            }
             (k, r) => Err(DecodeError::Invalid(format!(
                 "a {k:?} stream has no `{}` channel",
                 r.as_str()
             ))),
         }
+    }
+
+    /// The extension of a message on this stream: it has the header, and this stream's type
+    /// name (encoded last, so a message cut short lacks it; a message of another stream has
+    /// another).
+    fn extension(&self, data: &[u8]) -> Result<Extension, DecodeError> {
+        let e: Extension = parse("dexflow.Extension", data)?;
+        if e.header.is_none() {
+            return Err(DecodeError::Missing("the dexflow sample header"));
+        }
+        let want = self.kind.type_name();
+        if e.type_name != want {
+            return Err(DecodeError::Invalid(format!(
+                "type name `{}` where `{want}` was expected (a message cut short, or one of another stream)",
+                e.type_name
+            )));
+        }
+        Ok(e)
     }
 
     fn join(

@@ -74,8 +74,10 @@ pub struct Extension {
     /// The sample header.
     #[prost(message, optional, tag = "1000")]
     pub header: Option<Header>,
-    /// The runtime type name of the sample (`dexflow.Pose.v1`, ...).
-    #[prost(string, tag = "1001")]
+    /// The runtime type name of the sample (`dexflow.Pose.v1`, ...). The highest field number, so
+    /// it is encoded last: the decoder requires it, so a message cut short anywhere is refused.
+    /// New fields take numbers below it.
+    #[prost(string, tag = "1999")]
     pub type_name: String,
     /// Pose: the child frame.
     #[prost(string, tag = "1002")]
@@ -147,6 +149,31 @@ pub struct StreamSkew {
     /// Offset of each stream's sample from the grid time, ns (i64::MIN: missing).
     #[prost(sint64, repeated, tag = "6")]
     pub offset_ns: Vec<i64>,
+}
+
+/// A human-in-the-loop correction event.
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct CorrectionEvent {
+    /// The sample header (capture = when the human acted).
+    #[prost(message, optional, tag = "1")]
+    pub header: Option<Header>,
+    /// 1 start (the human takes over), 2 end (hands back), 3 mark.
+    #[prost(uint32, tag = "2")]
+    pub kind: u32,
+    /// Bits: 1 left arm, 2 right arm, 4 left hand, 8 right hand.
+    #[prost(uint32, tag = "3")]
+    pub targets: u32,
+    /// Who or what raised it.
+    #[prost(string, tag = "4")]
+    pub source: String,
+    /// A short note.
+    #[prost(string, tag = "5")]
+    pub note: String,
+    /// The runtime type name (`dexflow.CorrectionEvent.v1`). The highest field number, so it is
+    /// encoded last: the decoder requires it, so a message cut short anywhere, or one of another
+    /// stream, is refused. New fields take numbers below it.
+    #[prost(string, tag = "15")]
+    pub type_name: String,
 }
 
 fn field(
@@ -228,7 +255,7 @@ pub fn file_descriptor() -> FileDescriptorProto {
                 "Extension",
                 vec![
                     msg("header", 1000, "Header"),
-                    field("type_name", 1001, Type::String, O, None),
+                    field("type_name", 1999, Type::String, O, None),
                     field("child_frame_id", 1002, Type::String, O, None),
                     field("side", 1003, Type::Uint32, O, None),
                     field("reserved", 1004, Type::Uint32, R, None),
@@ -259,6 +286,17 @@ pub fn file_descriptor() -> FileDescriptorProto {
                     field("spread_ns", 4, Type::Sint64, O, None),
                     field("names", 5, Type::String, R, None),
                     field("offset_ns", 6, Type::Sint64, R, None),
+                ],
+            ),
+            message(
+                "CorrectionEvent",
+                vec![
+                    msg("header", 1, "Header"),
+                    field("kind", 2, Type::Uint32, O, None),
+                    field("targets", 3, Type::Uint32, O, None),
+                    field("source", 4, Type::String, O, None),
+                    field("note", 5, Type::String, O, None),
+                    field("type_name", 15, Type::String, O, None),
                 ],
             ),
         ],

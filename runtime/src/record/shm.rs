@@ -17,6 +17,7 @@ pub fn port_kind(kind: Kind) -> Box<dyn PortKind> {
         Kind::RobotCommand => Box::new(FixedKind::<RobotCommand>::new()),
         Kind::ActionChunk => Box::new(FixedKind::<ActionChunk>::new()),
         Kind::StreamSkew => Box::new(FixedKind::<StreamSkew>::new()),
+        Kind::CorrectionEvent => Box::new(FixedKind::<CorrectionEvent>::new()),
     }
 }
 
@@ -45,6 +46,9 @@ pub unsafe fn take(kind: Kind, raw: &RawSample) -> Sample {
             }
             Kind::ActionChunk => Sample::ActionChunk(Box::new(*(raw.fixed as *const ActionChunk))),
             Kind::StreamSkew => Sample::StreamSkew(Box::new(*(raw.fixed as *const StreamSkew))),
+            Kind::CorrectionEvent => {
+                Sample::CorrectionEvent(*(raw.fixed as *const CorrectionEvent))
+            }
         }
     }
 }
@@ -88,5 +92,6 @@ pub fn publish(port: &mut dyn OutputPort, sample: &Sample) -> Result<(), SendFai
         Sample::RobotCommand(m) => fixed(port, &**m),
         Sample::ActionChunk(m) => fixed(port, &**m),
         Sample::StreamSkew(m) => fixed(port, &**m),
+        Sample::CorrectionEvent(m) => fixed(port, m),
     }
 }

@@ -264,6 +264,41 @@ pub fn run(mut o: Options) -> Result<()> {
     {
         println!("    {topic}: {n} dropped");
     }
+    // Memory per minute: flat means the last minutes look like the first ones.
+    let minutes = (secs / 60.0).ceil() as usize;
+    let mut per_minute = Vec::new();
+    for m in 0..minutes {
+        let v: Vec<u64> = rec
+            .rss
+            .iter()
+            .filter(|(t, _)| (*t / 60.0) as usize == m)
+            .map(|r| r.1)
+            .collect();
+        if let (Some(lo), Some(hi)) = (v.iter().min(), v.iter().max()) {
+            per_minute.push(format!("{}-{}", lo / 1024, hi / 1024));
+        }
+    }
+    if !per_minute.is_empty() {
+        println!(
+            "  recorder RSS per minute, MB (min-max): {}",
+            per_minute.join(" ")
+        );
+    }
+    for (node, a) in &base.stats {
+        if let Some(b) = rec.stats.get(node) {
+            println!(
+                "  node `{node}`: steps {} / {} (without / with recording), skipped ticks {} / {}, misses {} / {}, step p99 {} / {}",
+                a.steps,
+                b.steps,
+                a.skipped_ticks,
+                b.skipped_ticks,
+                a.misses,
+                b.misses,
+                us(a.step_ns.p99),
+                us(b.step_ns.p99)
+            );
+        }
+    }
     if let (Some(first), Some(last)) = (rec.rss.first(), rec.rss.last()) {
         let max = rec.rss.iter().map(|r| r.1).max().unwrap_or(0);
         println!(

@@ -298,6 +298,7 @@ fn watch(
         RobotCommand,
         ActionChunk,
         StreamSkew,
+        CorrectionEvent,
         NodeStats
     );
     slice!(RgbdFrame, PointCloud, dexflow_operators::diagnostics::Blob);
