@@ -286,12 +286,18 @@ fn a_recording_holds_every_sample_and_opens_in_the_independent_tools() {
 
 #[test]
 fn split_files_keep_every_message_exactly_once() {
-    let p = prefix("split");
-    let dir = out_dir("split");
+    // By size on disk, and by capture time.
+    split_case("size", "max_mb: 0.5");
+    split_case("time", "max_s: 0.8");
+}
+
+fn split_case(name: &str, split: &str) {
+    let p = prefix(&format!("split{name}"));
+    let dir = out_dir(&format!("split-{name}"));
     let g = capture_graph(
-        "rec-split",
+        &format!("rec-split-{name}"),
         &format!(
-            "  path: {}\n  compression: zstd\n  chunk_kib: 64\n  split: {{ max_mb: 0.5 }}",
+            "  path: {}\n  compression: zstd\n  chunk_kib: 64\n  split: {{ {split} }}",
             dir.join("part.mcap").display()
         ),
     );
@@ -574,5 +580,92 @@ fn a_stalled_recorder_never_holds_up_the_graph_and_counts_what_it_missed() {
         gaps.to_string()
     );
     assert!(log.contains("`rig/chest` lost"), "{log}");
+    assert_eq!(leftovers(&p), Vec::<String>::new());
+}
+
+/// `--step` publishes one tick (the samples of one log time) per line on stdin, and stops at the
+/// end of input; `--speed max` publishes every sample of the file.
+#[test]
+fn a_stepped_replay_publishes_one_tick_per_line_and_a_fast_one_everything() {
+    let p = prefix("step");
+    let dir = out_dir("step");
+    let original = dir.join("o.mcap");
+    let g = capture_graph("rec-step", &format!("  path: {}", original.display()));
+    let out = dexflow_cmd(&p, &["run", g.to_str().unwrap(), "--for", "2s"], LONG);
+    assert!(out.status.success(), "{}", text(&out));
+    let recorded = read(&original);
+    let mut child = Command::new(dexflow())
+        .args([
+            "replay",
+            original.to_str().unwrap(),
+            "--graph",
+            g.to_str().unwrap(),
+            "--step",
+        ])
+        .current_dir(workspace())
+        .env("DEXFLOW_IOX_PREFIX", &p)
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    {
+        use std::io::Write;
+        let mut stdin = child.stdin.take().unwrap();
+        stdin.write_all(b"\n\n\n\n\n").unwrap();
+    } // closed: the sixth tick finds the end of input
+    let out = wait_output(child, LONG);
+    let log = text(&out);
+    assert!(out.status.success(), "{log}");
+    // The first five log times of the rig's streams, and the samples they hold.
+    let mut rig: Vec<(u64, &str)> = recorded
+        .samples
+        .iter()
+        .filter(|(k, _)| k.starts_with("rig/"))
+        .flat_map(|(k, v)| v.iter().map(move |s| (s.header().capture_ns, k.as_str())))
+        .collect();
+    rig.sort();
+    let mut ticks: Vec<u64> = rig.iter().map(|r| r.0).collect();
+    ticks.dedup();
+    let chest_in_five = rig
+        .iter()
+        .filter(|r| r.1 == "rig/chest" && r.0 <= ticks[4])
+        .count();
+    assert!(
+        log.contains(&format!(
+            "replay: rig/chest: {chest_in_five} samples published"
+        )),
+        "expected {chest_in_five} chest samples in 5 ticks:\n{log}"
+    );
+    assert_eq!(log.matches("Enter for the next").count(), 6, "{log}");
+
+    let out = dexflow_cmd(
+        &p,
+        &[
+            "replay",
+            original.to_str().unwrap(),
+            "--graph",
+            g.to_str().unwrap(),
+            "--speed",
+            "max",
+        ],
+        LONG,
+    );
+    let log = text(&out);
+    assert!(out.status.success(), "{log}");
+    for (stream, samples) in recorded
+        .samples
+        .iter()
+        .filter(|(k, _)| k.starts_with("rig/"))
+    {
+        assert!(
+            log.contains(&format!(
+                "replay: {stream}: {} samples published",
+                samples.len()
+            )),
+            "{stream}: {} recorded\n{log}",
+            samples.len()
+        );
+    }
     assert_eq!(leftovers(&p), Vec::<String>::new());
 }

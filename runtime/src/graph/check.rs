@@ -595,6 +595,11 @@ impl<'g> Checker<'g> {
             (1..=1 << 20).contains(&r.queue_mb),
             "use at least 1 MB",
         );
+        positive(
+            &["nice"],
+            (0..=19).contains(&r.nice),
+            "use 0 (normal priority) to 19 (lowest)",
+        );
         if let Some(split) = &r.split {
             let ok = |v: Option<f64>| v.is_none_or(|v| v.is_finite() && v > 0.0);
             positive(

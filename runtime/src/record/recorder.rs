@@ -96,6 +96,17 @@ fn record(launch: NodeLaunch) -> Result<(), String> {
     let config: RecorderConfig = serde_json::from_value(launch.config.clone())
         .map_err(|e| format!("recorder config: {e}"))?;
     let graph = launch.graph.clone();
+    if config.spec.nice != 0 {
+        // SAFETY: plain syscall on this process.
+        let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, config.spec.nice) };
+        if rc != 0 {
+            eprintln!(
+                "recorder: cannot set niceness {}: {}",
+                config.spec.nice,
+                std::io::Error::last_os_error()
+            );
+        }
+    }
     let iox = iceoryx_config();
     let node = NodeBuilder::new()
         .config(&iox)

@@ -146,6 +146,9 @@ pub fn default_replaced(g: &CheckedGraph, recorded: &BTreeMap<String, Kind>) -> 
         .collect()
 }
 
+/// How far (in log time) samples may arrive out of order in a file and still be replayed in order.
+const REORDER_NS: u64 = 500_000_000;
+
 /// How to play.
 #[derive(Debug, Clone, Default)]
 pub struct ReplayOptions {
@@ -214,6 +217,11 @@ pub fn play(
     let mut file = McapStream::open(path)?;
     let stdin = std::io::stdin();
     let mut pending: Vec<(String, Sample, u64)> = Vec::new();
+    // Samples in log-time order: a recorder writes them in the order it received them, which may
+    // interleave streams by a few ticks; a window of REORDER_NS puts them back in time order.
+    let mut queue: BTreeMap<(u64, u64), (String, Sample)> = BTreeMap::new();
+    let mut order = 0u64;
+    let mut latest = 0u64;
     loop {
         if stop.load(Ordering::Relaxed) {
             break;
@@ -261,7 +269,20 @@ pub fn play(
                 false
             }
         };
-        for (stream, mut sample, log) in pending.drain(..) {
+        for (stream, sample, log) in pending.drain(..) {
+            latest = latest.max(log);
+            order += 1;
+            queue.insert((log, order), (stream, sample));
+        }
+        while let Some(entry) = queue.first_entry() {
+            let log = entry.key().0;
+            if more && log.saturating_add(REORDER_NS) > latest {
+                break;
+            }
+            let (stream, mut sample) = entry.remove();
+            if stop.load(Ordering::Relaxed) {
+                break;
+            }
             let first = *first_log.get_or_insert(log);
             let rel = log.saturating_sub(first);
             let rel_out = match opts.speed {

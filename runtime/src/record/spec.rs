@@ -67,6 +67,10 @@ pub struct RecordSpec {
     /// relative to the graph file.
     #[serde(default)]
     pub attachments: Vec<String>,
+    /// Scheduling niceness of the recorder process (0 to 19). The recorder is off the real-time
+    /// path: when the cores are busy, the graph's nodes get the CPU first.
+    #[serde(default = "default_nice")]
+    pub nice: i32,
 }
 
 fn default_path() -> String {
@@ -80,6 +84,9 @@ fn default_flush_ms() -> u64 {
 }
 fn default_queue_mb() -> u64 {
     512
+}
+fn default_nice() -> i32 {
+    10
 }
 
 impl Default for RecordSpec {
@@ -95,6 +102,7 @@ impl Default for RecordSpec {
             split: None,
             queue_mb: default_queue_mb(),
             attachments: Vec::new(),
+            nice: default_nice(),
         }
     }
 }
