@@ -669,3 +669,21 @@ fn a_stepped_replay_publishes_one_tick_per_line_and_a_fast_one_everything() {
     }
     assert_eq!(leftovers(&p), Vec::<String>::new());
 }
+
+/// The repository's copy of the workplace's `check_mcap.py` (for clones without `shared/`
+/// beside them) is the same file, byte for byte, wherever the original can be found.
+#[test]
+fn the_copy_of_check_mcap_is_the_shared_one() {
+    let copy = std::fs::read(workspace().join("tools/python/check_mcap.py")).unwrap();
+    let shared = [
+        workspace().join("../shared/tools/check_mcap.py"),
+        PathBuf::from("/work/shared/tools/check_mcap.py"),
+    ];
+    for s in shared.iter().filter(|p| p.exists()) {
+        assert!(
+            std::fs::read(s).unwrap() == copy,
+            "tools/python/check_mcap.py differs from {}; copy it again",
+            s.display()
+        );
+    }
+}

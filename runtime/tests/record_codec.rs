@@ -2331,13 +2331,10 @@ fn require_python() {
     }
 }
 
+/// The shared checker through `tools/python/run_check_mcap.py` (which finds the workplace's
+/// `shared/tools/check_mcap.py`, or the repository's copy of it).
 fn check_mcap_script() -> PathBuf {
-    let beside = workspace().join("../shared/tools/check_mcap.py");
-    let path = [beside, PathBuf::from("/work/shared/tools/check_mcap.py")]
-        .into_iter()
-        .find(|p| p.exists())
-        .expect("shared/tools/check_mcap.py beside the repository");
-    path.canonicalize().unwrap()
+    workspace().join("tools/python/run_check_mcap.py")
 }
 
 const DECODE_MCAP: &str = concat!(

@@ -6,6 +6,10 @@ every released version of the package (checked 1.0.2 to 1.6.0) reads the CRC and
 so the checker fails with AttributeError on any file that has attachments. This keeps the CRC
 the reader reads on the record, so the checker's own comparison runs.
 
+The checker is the workplace's `shared/tools/check_mcap.py` beside the repository when it is
+there (or $DEXFLOW_CHECK_MCAP), else `tools/python/check_mcap.py`, a byte-identical copy kept in the
+repository for clones that have no `shared/` beside them (a test compares the two).
+
 usage: run_check_mcap.py FILE.mcap    (exit status and output are the checker's)
 """
 import os
@@ -15,7 +19,12 @@ import sys
 from mcap import records
 from mcap.data_stream import ReadDataStream
 
-CHECKER = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "..", "shared", "tools", "check_mcap.py")
+HERE = os.path.dirname(os.path.abspath(__file__))
+CANDIDATES = [
+    os.path.normpath(os.path.join(HERE, "..", "..", "..", "shared", "tools", "check_mcap.py")),
+    "/work/shared/tools/check_mcap.py",
+    os.path.join(HERE, "check_mcap.py"),
+]
 
 
 def _read(stream: ReadDataStream):
@@ -32,6 +41,6 @@ def _read(stream: ReadDataStream):
 records.Attachment.read = staticmethod(_read)
 
 if __name__ == "__main__":
-    checker = os.environ.get("DEXFLOW_CHECK_MCAP", os.path.normpath(CHECKER))
+    checker = os.environ.get("DEXFLOW_CHECK_MCAP") or next(p for p in CANDIDATES if os.path.isfile(p))
     sys.argv = [checker] + sys.argv[1:]
     runpy.run_path(checker, run_name="__main__")
