@@ -522,7 +522,7 @@ fn partial_load_keeps_every_part_that_loads() {
         [
             (2, 14),
             (3, 26),
-            (4, 27),
+            (4, 20),
             (7, 21),
             (8, 6),
             (9, 43),

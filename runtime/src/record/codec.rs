@@ -13,7 +13,8 @@
 //! | `ActionChunk`, `StreamSkew`, `CorrectionEvent` | `<topic>` | `dexflow.ActionChunk`, `dexflow.StreamSkew`, `dexflow.CorrectionEvent` |
 //!
 //! The fields a Foxglove schema has no place for travel in an [`Extension`] after the Foxglove
-//! message (see [`super::proto`]), so [`Decoder`] rebuilds every sample bit for bit. The MCAP
+//! message (see [`super::proto`]), so [`Decoder`] rebuilds every sample exactly
+//! (every field `==`; proto3 writes -0.0 as the default +0.0). The MCAP
 //! log time of a message is its capture stamp, the publish time its publish stamp, and the
 //! sequence the low 32 bits of the sample's `seq` (the full one is in the extension).
 

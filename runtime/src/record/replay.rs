@@ -3,7 +3,7 @@
 //! The recorded streams of the chosen nodes (by default: the graph's source nodes, those with no
 //! inputs, whose every output is in the file) are published on those nodes' services, and the
 //! rest of the graph runs as usual on the recorded data. Samples are decoded back to their
-//! shared-memory types bit for bit ([`super::codec::Decoder`]). Timing follows the log times:
+//! shared-memory types exactly ([`super::codec::Decoder`]). Timing follows the log times:
 //! at the original pace, faster or slower (`speed`), as fast as possible, or one tick per
 //! Enter (`step`). Unless `keep_stamps` is set, stamps are moved to the replay's clock (the
 //! same shift for capture, origin and depth stamps), so deadlines and resampling downstream see
