@@ -67,8 +67,10 @@ pub struct RecordSpec {
     /// relative to the graph file.
     #[serde(default)]
     pub attachments: Vec<String>,
-    /// Scheduling niceness of the recorder process (0 to 19). The recorder is off the real-time
-    /// path: when the cores are busy, the graph's nodes get the CPU first.
+    /// Scheduling niceness of the recorder process (0 to 19). 0 (the default) keeps up with the
+    /// full capture graph on 2 cores with no drops; a higher value gives the graph's ordinary
+    /// nodes the CPU first when the cores are oversubscribed, and the recorder then drops (and
+    /// counts) what its queue cannot hold. Nodes with `rt:` priorities preempt it either way.
     #[serde(default = "default_nice")]
     pub nice: i32,
 }
@@ -86,7 +88,7 @@ fn default_queue_mb() -> u64 {
     512
 }
 fn default_nice() -> i32 {
-    10
+    0
 }
 
 impl Default for RecordSpec {
