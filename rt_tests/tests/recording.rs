@@ -122,6 +122,15 @@ fn read(path: &Path) -> Read {
     r
 }
 
+/// The `ps` row of a graph's recorder once it runs.
+fn running_recorder(p: &str, graph: &str) -> (String, u32, String, u32) {
+    wait_for(LONG, "the recorder running", || {
+        ps(p, graph)?
+            .into_iter()
+            .find(|n| n.0 == "recorder" && n.2 == "running")
+    })
+}
+
 fn python(script: &str, args: &[&str]) -> std::process::Output {
     let out = Command::new("python3")
         .arg(workspace().join(script))
@@ -351,11 +360,7 @@ fn a_killed_recorder_loses_at_most_its_last_chunk_and_is_restarted() {
         ),
     );
     let run = Running::start(&p, g.to_str().unwrap(), &[]);
-    let recorder = wait_for(LONG, "the recorder running", || {
-        ps(&p, "rec-kill")?
-            .into_iter()
-            .find(|n| n.0 == "recorder" && n.2 == "running")
-    });
+    let recorder = running_recorder(&p, "rec-kill");
     // Let it write a few chunks, then kill it the hard way.
     wait_for(LONG, "a few chunks on disk", || {
         (std::fs::metadata(&file).ok()?.len() > 4 * chunk_kib * 1024).then_some(())
@@ -527,11 +532,7 @@ fn a_stalled_recorder_never_holds_up_the_graph_and_counts_what_it_missed() {
     let file = dir.join("s.mcap");
     let g = capture_graph("rec-stall", &format!("  path: {}", file.display()));
     let run = Running::start(&p, g.to_str().unwrap(), &["--summary"]);
-    let recorder = wait_for(LONG, "the recorder running", || {
-        ps(&p, "rec-stall")?
-            .into_iter()
-            .find(|n| n.0 == "recorder" && n.2 == "running")
-    });
+    let recorder = running_recorder(&p, "rec-stall");
     std::thread::sleep(Duration::from_secs(1));
     // SAFETY: signalling a process of this test's graph.
     unsafe { libc::kill(recorder.1 as libc::pid_t, libc::SIGSTOP) };

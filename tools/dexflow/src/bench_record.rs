@@ -313,24 +313,17 @@ pub fn run(mut o: Options) -> Result<()> {
     }
     let loop_fig = |s: &BTreeMap<String, NodeStats>| s.get(&o.loop_node).copied();
     if let (Some(a), Some(b)) = (loop_fig(&base.stats), loop_fig(&rec.stats)) {
-        println!(
-            "  `{}` period jitter without recording: p50 {} p99 {} max {}; misses {} skipped ticks {}",
-            o.loop_node,
-            us(a.jitter_ns.p50),
-            us(a.jitter_ns.p99),
-            us(a.jitter_ns.max),
-            a.misses,
-            a.skipped_ticks
-        );
-        println!(
-            "  `{}` period jitter with recording:    p50 {} p99 {} max {}; misses {} skipped ticks {}",
-            o.loop_node,
-            us(b.jitter_ns.p50),
-            us(b.jitter_ns.p99),
-            us(b.jitter_ns.max),
-            b.misses,
-            b.skipped_ticks
-        );
+        for (when, f) in [("without recording", a), ("with recording:   ", b)] {
+            println!(
+                "  `{}` period jitter {when}: p50 {} p99 {} max {}; misses {} skipped ticks {}",
+                o.loop_node,
+                us(f.jitter_ns.p50),
+                us(f.jitter_ns.p99),
+                us(f.jitter_ns.max),
+                f.misses,
+                f.skipped_ticks
+            );
+        }
         println!(
             "  jitter p99 ratio (with / without): {:.2}",
             b.jitter_ns.p99 as f64 / a.jitter_ns.p99.max(1) as f64
