@@ -162,10 +162,13 @@ fn a_recording_holds_every_sample_and_opens_in_the_independent_tools() {
     let p = prefix("record");
     let dir = out_dir("all");
     let file = dir.join("capture.mcap");
+    // A robot description beside the graph file, attached through `attachments:`.
+    let urdf = graph_file("rec-all", "").with_file_name("robot.urdf");
+    std::fs::write(&urdf, "<robot name=\"test\"/>\n").unwrap();
     let g = capture_graph(
         "rec-all",
         &format!(
-            "  path: {}\n  compression: lz4\n  chunk_kib: 256",
+            "  path: {}\n  compression: lz4\n  chunk_kib: 256\n  attachments: [robot.urdf]",
             file.display()
         ),
     );
@@ -237,6 +240,11 @@ fn a_recording_holds_every_sample_and_opens_in_the_independent_tools() {
     );
     assert!(
         r.attachments.contains(&"calibration.json".to_owned()),
+        "{:?}",
+        r.attachments
+    );
+    assert!(
+        r.attachments.contains(&"robot.urdf".to_owned()),
         "{:?}",
         r.attachments
     );
