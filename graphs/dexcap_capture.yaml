@@ -1,6 +1,7 @@
 # The human side of DexCap, as deployed on the NUC: capture at 60 Hz (chest and wrist poses, two
 # 21-joint gloves, 1280x720 RGB-D with depth at 30 fps), resampled by timestamp onto the robot's
-# 20 Hz grid, and turned into 1000-point clouds in the world frame for the policy.
+# 20 Hz grid, and turned into 1000-point clouds in the world frame for the policy; the hands and
+# wrists are retargeted live onto the robot (two LEAP hands, two Franka arms) at the same 20 Hz.
 #
 # This graph runs on the simulated rig, so it needs no hardware. For the real rig, replace `rig`
 # with `capture.rokoko_udp` (gloves) and the T265 / L515 drivers. To replay a DexCap recording,
@@ -40,6 +41,14 @@ nodes:
       table_plane: [0.0, 0.766044, 0.642788, 0.55]
       width: 1280
       height: 720
+  retarget:
+    operator: retarget.dexcap
+    # One solve per 20 Hz grid time: the resampler publishes the right hand last.
+    inputs:
+      right_hand: { from: down/right_hand, deadline_ms: 200 }
+      left_hand: { from: down/left_hand, trigger: false }
+      left_wrist: { from: down/left_wrist, trigger: false }
+      right_wrist: { from: down/right_wrist, trigger: false }
 record:
   path: recordings/{graph}-{time}.mcap
   # RGB-D at 60 Hz is ~220 MB/s raw; lz4 keeps up on one core where zstd does not.

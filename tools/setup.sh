@@ -11,12 +11,14 @@ set -euo pipefail
 #   foxglove-schemas-protobuf  Foxglove's well-known schemas as Python classes (make_foxglove_mcap.py)
 #   rerun-sdk                  the `rerun` CLI (mcap check/convert, rrd verify) and rerun.chunk.RrdReader
 #                              of tools/python/check_rerun.py; brings numpy and pyarrow
+#   pybullet                   the PyBullet IK baseline of `dexflow bench ik` (tools/python/bench_pybullet_ik.py)
 PACKAGES=(
     "iceoryx2==0.10.0 iceoryx2"
     "mcap==1.6.0 mcap"
     "protobuf==7.37.0 google.protobuf"
     "foxglove-schemas-protobuf==0.4.0 foxglove_schemas_protobuf"
     "rerun-sdk==0.41.0 rerun"
+    "pybullet==3.2.7 pybullet"
 )
 
 PYTHON="${PYTHON:-python3}"

@@ -2,6 +2,7 @@
 #![deny(missing_docs)]
 
 pub mod diagnostics;
+pub mod retarget;
 pub mod sources;
 pub mod transforms;
 pub mod validate;
@@ -55,6 +56,7 @@ builtin_operators!(
     transforms::pointcloud::PointCloudOp,
     sources::rokoko::RokokoReceiver,
     sources::sim_rig::SimRig,
+    retarget::Retarget,
 );
 
 /// The catalog of built-in operators.

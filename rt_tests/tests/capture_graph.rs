@@ -21,7 +21,7 @@ fn every_stream_of_the_capture_graph_arrives_at_its_rate() {
         &["--summary", "--no-record"],
     );
     wait_for(LONG, "all nodes running", || {
-        ps(&p, "dexcap-capture").filter(|r| r.len() == 3 && r.iter().all(|n| n.2 == "running"))
+        ps(&p, "dexcap-capture").filter(|r| r.len() == 4 && r.iter().all(|n| n.2 == "running"))
     });
     // (stream, nominal rate, the schedule its capture stamps lie on). The rig stamps every
     // sample with its 60 Hz tick; the resampler's poses and skew carry its 20 Hz grid times; its

@@ -328,6 +328,42 @@ fn random_correction_event(r: &mut Rng) -> Sample {
     })
 }
 
+/// Flag words: the documented bits mostly; any u32 goes through the codec unchanged too.
+fn random_flags(r: &mut Rng, bits: &[u32]) -> u32 {
+    match r.below(3) {
+        0 => r.u32(),
+        _ => bits
+            .iter()
+            .filter(|_| r.below(2) == 0)
+            .fold(0, |a, b| a | b),
+    }
+}
+
+fn random_retarget_status(r: &mut Rng) -> Sample {
+    use retarget_arm_flags as arm;
+    use retarget_hand_flags as hand;
+    let hand_bits = [
+        hand::INVALID_TARGET,
+        hand::UNREACHED,
+        hand::SOLVER_FAILED,
+        hand::COLLISION,
+    ];
+    let arm_bits = [arm::UNREACHABLE, arm::SINGULAR, arm::INVALID_TARGET];
+    // Finite floats only (NaN != NaN under `==`): NaN has `retarget_status_nan_round_trips_bit_exactly`.
+    Sample::RetargetStatus(RetargetStatus {
+        header: r.header(),
+        fingertip_error_mm: r.array(|r| r.array(Rng::f32)),
+        arm_position_error_mm: r.array(Rng::f32),
+        arm_orientation_error_deg: r.array(Rng::f32),
+        hand_flags: r.array(|r| random_flags(r, &hand_bits)),
+        arm_flags: r.array(|r| random_flags(r, &arm_bits)),
+        hand_iterations: r.array(Rng::u32),
+        arm_iterations: r.array(Rng::u32),
+        solve_us: r.u32(),
+        reserved: r.u32(),
+    })
+}
+
 fn random_sample(kind: Kind, r: &mut Rng) -> Sample {
     let s = match kind {
         Kind::Pose => random_pose(r),
@@ -342,6 +378,7 @@ fn random_sample(kind: Kind, r: &mut Rng) -> Sample {
         Kind::ActionChunk => random_action_chunk(r),
         Kind::StreamSkew => random_stream_skew(r),
         Kind::CorrectionEvent => random_correction_event(r),
+        Kind::RetargetStatus => random_retarget_status(r),
     };
     assert_eq!(s.kind(), kind);
     s
@@ -518,6 +555,7 @@ fn extreme_headers_and_empty_payloads_round_trip() {
             Sample::ActionChunk(Box::new(zeroed())),
             Sample::StreamSkew(Box::new(zeroed())),
             Sample::CorrectionEvent(zeroed()),
+            Sample::RetargetStatus(zeroed()),
         ];
         for mut s in zeros {
             *s.header_mut() = h;
@@ -585,6 +623,123 @@ fn full_length_and_multibyte_names_round_trip() {
             check_foxglove_view(s, &out);
         }
     }
+}
+
+/// Every word of a retargeting status, floats as their bits: compares bit for bit where `==`
+/// cannot (NaN != NaN) and `Debug` does not (every NaN prints as `NaN`).
+fn retarget_words(s: &RetargetStatus) -> Vec<u64> {
+    let h = &s.header;
+    let mut w = vec![h.seq, h.capture_ns, h.origin_ns, h.publish_ns];
+    let floats = s
+        .fingertip_error_mm
+        .as_flattened()
+        .iter()
+        .chain(&s.arm_position_error_mm)
+        .chain(&s.arm_orientation_error_deg);
+    w.extend(floats.map(|x| u64::from(x.to_bits())));
+    let ints = [
+        s.hand_flags,
+        s.arm_flags,
+        s.hand_iterations,
+        s.arm_iterations,
+    ];
+    w.extend(ints.as_flattened().iter().map(|&x| u64::from(x)));
+    w.extend([s.solve_us, s.reserved].map(u64::from));
+    // Four u64 stamps, then 4-byte words: every byte of the struct (it has no padding).
+    assert_eq!(
+        4 * 8 + (w.len() - 4) * 4,
+        core::mem::size_of::<RetargetStatus>(),
+        "retarget_words misses a field"
+    );
+    w
+}
+
+/// A status as the retargeting operator writes it for invalid targets (NaN errors, the flags
+/// set), with NaNs of other payloads and signs, a signalling NaN, infinities, -0.0, a subnormal.
+fn nan_retarget_status() -> RetargetStatus {
+    use retarget_arm_flags as arm;
+    use retarget_hand_flags as hand;
+    RetargetStatus {
+        header: Header {
+            seq: (3 << 32) + 41,
+            capture_ns: 1_700_000_000_123_456_789,
+            origin_ns: 1_700_000_000_100_000_000,
+            publish_ns: 1_700_000_000_125_000_000,
+        },
+        fingertip_error_mm: [
+            [f32::NAN; 4],
+            [1.5, f32::from_bits(0x7fc0_beef), -0.0, f32::INFINITY],
+        ],
+        arm_position_error_mm: [f32::from_bits(0xffc0_0001), 1e-45],
+        arm_orientation_error_deg: [f32::from_bits(0x7f80_0001), f32::NEG_INFINITY],
+        hand_flags: [
+            hand::INVALID_TARGET,
+            hand::UNREACHED | hand::SOLVER_FAILED | hand::COLLISION,
+        ],
+        arm_flags: [arm::INVALID_TARGET, arm::UNREACHABLE | arm::SINGULAR],
+        hand_iterations: [0, 12],
+        arm_iterations: [0, 40],
+        solve_us: 850,
+        reserved: 0,
+    }
+}
+
+#[test]
+fn retarget_status_nan_round_trips_bit_exactly() {
+    let want = nan_retarget_status();
+    assert!(want.fingertip_error_mm[0].iter().all(|x| x.is_nan()));
+    let mut samples = vec![want];
+    // And through every float slot in turn, with the other slots finite.
+    let mut r = Rng::new(4711);
+    for i in 0..12 {
+        let Sample::RetargetStatus(mut s) = random_retarget_status(&mut r) else {
+            unreachable!()
+        };
+        let nan = f32::from_bits(0x7fc0_0000 | i as u32);
+        match i {
+            0..8 => s.fingertip_error_mm[i / 4][i % 4] = nan,
+            8 | 9 => s.arm_position_error_mm[i - 8] = nan,
+            _ => s.arm_orientation_error_deg[i - 10] = nan,
+        }
+        samples.push(s);
+    }
+    for s in samples {
+        let sample = Sample::RetargetStatus(s);
+        let out = encode(&sample);
+        check_encoded(&sample, &out);
+        check_foxglove_view(&sample, &out);
+        let (got, d) = decode(Kind::RetargetStatus, &out);
+        assert_eq!(d.pending(), 0);
+        let [Sample::RetargetStatus(got)] = got.as_slice() else {
+            panic!("{got:?}")
+        };
+        assert_eq!(retarget_words(got), retarget_words(&s), "{s:?}");
+    }
+
+    // Through an MCAP file as the recorder writes it, read back by the mcap crate.
+    let tmp = TempFile::new("retarget_nan");
+    let stream = Stream {
+        topic: "/retarget/retarget/status".to_owned(),
+        kind: Kind::RetargetStatus,
+        samples: vec![Sample::RetargetStatus(want)],
+    };
+    write_mcap(&tmp.0, &[stream]);
+    let bytes = std::fs::read(&tmp.0).unwrap();
+    let mut d = Decoder::new(Kind::RetargetStatus);
+    let mut got = Vec::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        assert_eq!(
+            m.channel.schema.as_ref().unwrap().name,
+            "dexflow.RetargetStatus"
+        );
+        let role = Role::parse(&m.channel.metadata["dexflow.role"]).unwrap();
+        got.extend(d.push(role, &m.data).unwrap());
+    }
+    let [Sample::RetargetStatus(got)] = got.as_slice() else {
+        panic!("{got:?}")
+    };
+    assert_eq!(retarget_words(got), retarget_words(&want));
 }
 
 #[test]
@@ -878,6 +1033,59 @@ fn check_foxglove_view(sample: &Sample, out: &[Encoded]) {
                 "CorrectionEvent: log time, publish time, sequence"
             );
         }
+        Sample::RetargetStatus(st) => {
+            assert_eq!(out.len(), 1);
+            let m = proto::RetargetStatus::decode(out[0].data.as_slice()).unwrap();
+            assert_eq!(
+                m.header,
+                Some(proto::Header {
+                    seq: h.seq,
+                    capture_ns: h.capture_ns,
+                    origin_ns: h.origin_ns,
+                    publish_ns: h.publish_ns,
+                }),
+                "RetargetStatus header"
+            );
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
+            let tips: Vec<f32> = st.fingertip_error_mm.iter().flatten().copied().collect();
+            assert_eq!(bits(&m.fingertip_error_mm), bits(&tips), "fingertip errors");
+            assert_eq!(
+                bits(&m.arm_position_error_mm),
+                bits(&st.arm_position_error_mm)
+            );
+            assert_eq!(
+                bits(&m.arm_orientation_error_deg),
+                bits(&st.arm_orientation_error_deg)
+            );
+            assert_eq!(
+                (
+                    m.hand_flags.as_slice(),
+                    m.arm_flags.as_slice(),
+                    m.hand_iterations.as_slice(),
+                    m.arm_iterations.as_slice()
+                ),
+                (
+                    st.hand_flags.as_slice(),
+                    st.arm_flags.as_slice(),
+                    st.hand_iterations.as_slice(),
+                    st.arm_iterations.as_slice()
+                )
+            );
+            assert_eq!((m.solve_us, m.reserved), (st.solve_us, st.reserved));
+            assert_eq!(m.type_name, "dexflow.RetargetStatus.v1");
+            // Nothing but the schema's fields (no extension on a dexflow message).
+            assert_eq!(
+                m.encode_to_vec(),
+                out[0].data,
+                "RetargetStatus: extra bytes"
+            );
+            let e = &out[0];
+            assert_eq!(
+                (e.log_time, e.publish_time, e.sequence),
+                (h.capture_ns, h.publish_ns, (h.seq & 0xffff_ffff) as u32),
+                "RetargetStatus: log time, publish time, sequence"
+            );
+        }
     }
 }
 
@@ -988,6 +1196,7 @@ fn every_channel_schema_is_a_complete_descriptor_set() {
                 (Kind::ActionChunk, _) => "dexflow.ActionChunk",
                 (Kind::StreamSkew, _) => "dexflow.StreamSkew",
                 (Kind::CorrectionEvent, _) => "dexflow.CorrectionEvent",
+                (Kind::RetargetStatus, _) => "dexflow.RetargetStatus",
             };
             assert_eq!(c.schema.name, expected_schema, "{what}");
             // Self-contained: every file it imports and every type it names are in the set
@@ -1028,6 +1237,7 @@ fn every_channel_schema_is_a_complete_descriptor_set() {
             "dexflow.CorrectionEvent",
             "dexflow.Extension",
             "dexflow.Header",
+            "dexflow.RetargetStatus",
             "dexflow.RgbdInfo",
             "dexflow.StreamSkew"
         ]
@@ -1610,7 +1820,7 @@ fn dexflow_descriptor_matches_the_prost_structs() {
                     header: Some(header),
                     ..k0()
                 },
-                vec![header_value],
+                vec![header_value.clone()],
             ),
             one(
                 "kind",
@@ -1654,6 +1864,132 @@ fn dexflow_descriptor_matches_the_prost_structs() {
             ),
         ],
     );
+
+    // Floats that tell float from double and keep their bits on the wire (NaN with a payload).
+    let nan = f32::from_bits(0x7fc0_1234);
+    let status = proto::RetargetStatus {
+        header: Some(header),
+        fingertip_error_mm: vec![0.5, -1.25, f32::MAX],
+        arm_position_error_mm: vec![2.5, 1e-45],
+        arm_orientation_error_deg: vec![-0.75, 90.0],
+        hand_flags: vec![retarget_hand_flags::COLLISION, u32::MAX],
+        arm_flags: vec![retarget_arm_flags::SINGULAR, 0],
+        hand_iterations: vec![3, 1 << 20],
+        arm_iterations: vec![u32::MAX, 7],
+        solve_us: 1234,
+        reserved: u32::MAX,
+        type_name: "dexflow.RetargetStatus.v1".into(),
+    };
+    let t0 = proto::RetargetStatus::default;
+    check_against_descriptor(
+        &msgs,
+        "dexflow.RetargetStatus",
+        &status,
+        &[
+            one(
+                "header",
+                proto::RetargetStatus {
+                    header: Some(header),
+                    ..t0()
+                },
+                vec![header_value],
+            ),
+            one(
+                "fingertip_error_mm",
+                proto::RetargetStatus {
+                    fingertip_error_mm: vec![0.5, -1.25, f32::MAX],
+                    ..t0()
+                },
+                vec![F32(0.5), F32(-1.25), F32(f32::MAX)],
+            ),
+            one(
+                "arm_position_error_mm",
+                proto::RetargetStatus {
+                    arm_position_error_mm: vec![2.5, 1e-45],
+                    ..t0()
+                },
+                vec![F32(2.5), F32(1e-45)],
+            ),
+            one(
+                "arm_orientation_error_deg",
+                proto::RetargetStatus {
+                    arm_orientation_error_deg: vec![-0.75, 90.0],
+                    ..t0()
+                },
+                vec![F32(-0.75), F32(90.0)],
+            ),
+            one(
+                "hand_flags",
+                proto::RetargetStatus {
+                    hand_flags: vec![retarget_hand_flags::COLLISION, u32::MAX],
+                    ..t0()
+                },
+                vec![U(retarget_hand_flags::COLLISION.into()), U(u32::MAX.into())],
+            ),
+            one(
+                "arm_flags",
+                proto::RetargetStatus {
+                    arm_flags: vec![retarget_arm_flags::SINGULAR, 0],
+                    ..t0()
+                },
+                vec![U(retarget_arm_flags::SINGULAR.into()), U(0)],
+            ),
+            one(
+                "hand_iterations",
+                proto::RetargetStatus {
+                    hand_iterations: vec![3, 1 << 20],
+                    ..t0()
+                },
+                vec![U(3), U(1 << 20)],
+            ),
+            one(
+                "arm_iterations",
+                proto::RetargetStatus {
+                    arm_iterations: vec![u32::MAX, 7],
+                    ..t0()
+                },
+                vec![U(u32::MAX.into()), U(7)],
+            ),
+            one(
+                "solve_us",
+                proto::RetargetStatus {
+                    solve_us: 1234,
+                    ..t0()
+                },
+                vec![U(1234)],
+            ),
+            one(
+                "reserved",
+                proto::RetargetStatus {
+                    reserved: u32::MAX,
+                    ..t0()
+                },
+                vec![U(u32::MAX.into())],
+            ),
+            one(
+                "type_name",
+                proto::RetargetStatus {
+                    type_name: "dexflow.RetargetStatus.v1".into(),
+                    ..t0()
+                },
+                vec![S("dexflow.RetargetStatus.v1".into())],
+            ),
+        ],
+    );
+    // A NaN read back by the descriptor has the bits written (`Value` compares NaN unequal).
+    let alone = proto::RetargetStatus {
+        fingertip_error_mm: vec![nan, -0.0],
+        ..t0()
+    };
+    let got = read_by_descriptor(&msgs, "dexflow.RetargetStatus", &alone.encode_to_vec());
+    let bits: Vec<u32> = got[&2]
+        .iter()
+        .map(|v| match v {
+            F32(x) => x.to_bits(),
+            v => panic!("fingertip_error_mm read as {v:?}"),
+        })
+        .collect();
+    assert_eq!(bits, [nan.to_bits(), (-0.0f32).to_bits()]);
 
     // The extension stays clear of Foxglove's field numbers.
     let e = msgs["dexflow.Extension"];
@@ -1755,6 +2091,7 @@ fn every_truncation_is_an_error() {
         random_action_chunk(&mut r),
         random_stream_skew(&mut r),
         random_correction_event(&mut r),
+        random_retarget_status(&mut r),
     ];
     for s in &samples {
         let kind = s.kind();
@@ -2036,7 +2373,10 @@ fn foxglove_messages_without_the_extension_are_errors() {
             if !data_roles(kind).contains(&e.role)
                 || matches!(
                     kind,
-                    Kind::ActionChunk | Kind::StreamSkew | Kind::CorrectionEvent
+                    Kind::ActionChunk
+                        | Kind::StreamSkew
+                        | Kind::CorrectionEvent
+                        | Kind::RetargetStatus
                 )
             {
                 continue;
@@ -2106,6 +2446,53 @@ fn foxglove_messages_without_the_extension_are_errors() {
     );
     assert!(matches!(e, DecodeError::Missing(_)), "{e:?}");
     assert!(e.to_string().contains("header"), "{e}");
+    let t = encode(&random_retarget_status(&mut r));
+    let full = proto::RetargetStatus::decode(t[0].data.as_slice()).unwrap();
+    let m = proto::RetargetStatus {
+        header: None,
+        ..full.clone()
+    };
+    let e = expect_err(
+        Kind::RetargetStatus,
+        Role::Main,
+        &m.encode_to_vec(),
+        "a retargeting status without a header",
+    );
+    assert!(matches!(e, DecodeError::Missing(_)), "{e:?}");
+    assert!(e.to_string().contains("header"), "{e}");
+    // Arrays of another length than the sample's.
+    let mut m = full.clone();
+    m.fingertip_error_mm.pop();
+    let e = expect_err(
+        Kind::RetargetStatus,
+        Role::Main,
+        &m.encode_to_vec(),
+        "7 fingertip errors",
+    );
+    assert!(
+        e.to_string().contains("fingertip errors has 7 values"),
+        "{e}"
+    );
+    let mut m = full.clone();
+    m.arm_flags.push(0);
+    let e = expect_err(
+        Kind::RetargetStatus,
+        Role::Main,
+        &m.encode_to_vec(),
+        "3 arm flags",
+    );
+    assert!(e.to_string().contains("arm flags has 3 values"), "{e}");
+    let m = proto::RetargetStatus {
+        type_name: String::new(),
+        ..full
+    };
+    let e = expect_err(
+        Kind::RetargetStatus,
+        Role::Main,
+        &m.encode_to_vec(),
+        "a retargeting status without its type name",
+    );
+    assert!(e.to_string().contains("type name"), "{e}");
 }
 
 /// Ordinary samples whose messages leave out fields a decoder of another kind might trip over
@@ -2135,6 +2522,7 @@ fn edge_samples(r: &mut Rng) -> Vec<Sample> {
     (c.source, c.note) = (FrameName::new(""), FrameName::new(""));
     out.push(Sample::CorrectionEvent(c));
     out.push(Sample::CorrectionEvent(zeroed()));
+    out.push(Sample::RetargetStatus(zeroed()));
     out
 }
 
@@ -2198,6 +2586,7 @@ fn test_streams() -> Vec<Stream> {
         Kind::ActionChunk => "/policy/actions",
         Kind::StreamSkew => "/resampler/skew",
         Kind::CorrectionEvent => "/operator/correction",
+        Kind::RetargetStatus => "/retarget/status",
     };
     Kind::ALL
         .into_iter()
@@ -2560,6 +2949,50 @@ fn python_decoder_reports_bad_messages() {
 }
 
 #[test]
+fn python_decoder_reads_nan_retarget_status() {
+    // The independent decoder on a status with NaN errors (what an invalid target gives).
+    let mut r = Rng::new(32);
+    let mut samples = vec![Sample::RetargetStatus(nan_retarget_status())];
+    samples.extend((0..3).map(|_| {
+        let mut s = random_retarget_status(&mut r);
+        *s.header_mut() = Header {
+            capture_ns: 1_700_000_000_200_000_000,
+            ..nan_retarget_status().header
+        };
+        s
+    }));
+    let tmp = TempFile::new("retarget_python");
+    let topic = "/retarget/retarget/status";
+    let counts = write_mcap(
+        &tmp.0,
+        &[Stream {
+            topic: topic.to_owned(),
+            kind: Kind::RetargetStatus,
+            samples,
+        }],
+    );
+    assert_eq!(counts[topic], 4);
+    require_python();
+    let (ok, out) = run_python(&[DECODE_MCAP, tmp.0.to_str().unwrap(), "--json"]);
+    assert!(ok, "decode_mcap.py failed:\n{out}");
+    let summary: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(summary["problems"].as_array().map(Vec::len), Some(0));
+    assert_eq!(
+        summary["notes"].as_array().map(Vec::len),
+        Some(0),
+        "{}",
+        summary["notes"]
+    );
+    let t = &summary["topics"][topic];
+    assert_eq!(t["schema"], "dexflow.RetargetStatus", "{t}");
+    assert_eq!(t["count"], 4, "{t}");
+    let sample = &t["sample"];
+    assert_eq!(sample["fingertip_error_mm"][0], "nan", "{sample}");
+    assert_eq!(sample["hand_flags"], serde_json::json!([1, 14]), "{sample}");
+    assert_eq!(sample["type_name"], "dexflow.RetargetStatus.v1", "{sample}");
+}
+
+#[test]
 fn python_decoder_without_dexflow_channels() {
     // No dexflow.* schema in the file: the script builds dexflow.Extension on its own.
     let streams: Vec<Stream> = test_streams()
@@ -2571,7 +3004,7 @@ fn python_decoder_without_dexflow_channels() {
                 .all(|c| !c.schema.name.starts_with("dexflow."))
         })
         .collect();
-    assert_eq!(streams.len(), Kind::ALL.len() - 3, "the Foxglove kinds");
+    assert_eq!(streams.len(), Kind::ALL.len() - 4, "the Foxglove kinds");
     let tmp = TempFile::new("foxglove");
     let path = tmp.0.clone();
     let counts = write_mcap(&path, &streams);

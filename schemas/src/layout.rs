@@ -120,6 +120,18 @@ pub fn layouts() -> Vec<TypeLayout> {
             arms: "[dexflow.ArmTarget.v1; 2]",
             hands: "[[f64; 16]; 2]",
         }),
+        layout!(RetargetStatus {
+            header: "dexflow.Header.v1",
+            fingertip_error_mm: "[[f32; 4]; 2]",
+            arm_position_error_mm: "[f32; 2]",
+            arm_orientation_error_deg: "[f32; 2]",
+            hand_flags: "[u32; 2]",
+            arm_flags: "[u32; 2]",
+            hand_iterations: "[u32; 2]",
+            arm_iterations: "[u32; 2]",
+            solve_us: "u32",
+            reserved: "u32",
+        }),
         layout!(StreamSkew {
             header: "dexflow.Header.v1",
             count: "u32",

@@ -257,6 +257,57 @@ pub struct RobotCommand {
     pub hands: [[f64; LEAP_JOINTS]; 2],
 }
 
+/// Bits of [`RetargetStatus::hand_flags`].
+pub mod retarget_hand_flags {
+    /// A fingertip target was NaN or infinite; that finger held its previous joints.
+    pub const INVALID_TARGET: u32 = 1;
+    /// A fingertip ended farther than 5 mm from its target (out of reach, or blocked by a joint
+    /// limit or another finger).
+    pub const UNREACHED: u32 = 2;
+    /// The QP solver failed in some iteration (that step was skipped).
+    pub const SOLVER_FAILED: u32 = 4;
+    /// Fingers were held apart by the self-collision constraints below their minimum distance.
+    pub const COLLISION: u32 = 8;
+}
+
+/// Bits of [`RetargetStatus::arm_flags`].
+pub mod retarget_arm_flags {
+    /// The wrist target was out of the arm's reach: the best-effort pose is published.
+    pub const UNREACHABLE: u32 = 1;
+    /// The arm is at or near a singular configuration.
+    pub const SINGULAR: u32 = 2;
+    /// The wrist target was NaN or infinite: the arm holds its last joints.
+    pub const INVALID_TARGET: u32 = 4;
+}
+
+/// What the retargeting IK achieved in one step: remaining errors and flags per hand and arm.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("dexflow.RetargetStatus.v1")]
+pub struct RetargetStatus {
+    /// Sample header (origin: the oldest human sample the step used).
+    pub header: Header,
+    /// Remaining fingertip errors, mm, [left, right] x [index, middle, ring, thumb]; NaN where the
+    /// target was invalid.
+    pub fingertip_error_mm: [[f32; 4]; 2],
+    /// Remaining flange position error, mm, left then right.
+    pub arm_position_error_mm: [f32; 2],
+    /// Remaining flange orientation error, degrees, left then right.
+    pub arm_orientation_error_deg: [f32; 2],
+    /// [`retarget_hand_flags`], left then right.
+    pub hand_flags: [u32; 2],
+    /// [`retarget_arm_flags`], left then right.
+    pub arm_flags: [u32; 2],
+    /// Hand IK iterations this step, left then right.
+    pub hand_iterations: [u32; 2],
+    /// Arm IK iterations this step, left then right.
+    pub arm_iterations: [u32; 2],
+    /// Wall time of the whole solve, microseconds.
+    pub solve_us: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+}
+
 /// Values per action step: 2 wrist positions (6) + 2 quaternions (8) + 2 x 16 finger joints.
 pub const ACTION_DIM: usize = 46;
 /// Largest prediction horizon an [`ActionChunk`] holds.
@@ -286,6 +337,7 @@ stamped!(
     PointCloudHeader,
     RobotState,
     RobotCommand,
+    RetargetStatus,
     ActionChunk
 );
 
@@ -293,6 +345,7 @@ impl Message for Pose {}
 impl Message for HandJoints {}
 impl Message for RobotState {}
 impl Message for RobotCommand {}
+impl Message for RetargetStatus {}
 impl Message for ActionChunk {}
 
 /// Most streams a [`StreamSkew`] reports.

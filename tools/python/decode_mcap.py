@@ -136,6 +136,19 @@ BUILTIN_DEXFLOW = [
         ("note", 5, T.TYPE_STRING, False, None),
         ("type_name", 15, T.TYPE_STRING, False, None),
     ]),
+    ("RetargetStatus", [
+        ("header", 1, T.TYPE_MESSAGE, False, "Header"),
+        ("fingertip_error_mm", 2, T.TYPE_FLOAT, True, None),
+        ("arm_position_error_mm", 3, T.TYPE_FLOAT, True, None),
+        ("arm_orientation_error_deg", 4, T.TYPE_FLOAT, True, None),
+        ("hand_flags", 5, T.TYPE_UINT32, True, None),
+        ("arm_flags", 6, T.TYPE_UINT32, True, None),
+        ("hand_iterations", 7, T.TYPE_UINT32, True, None),
+        ("arm_iterations", 8, T.TYPE_UINT32, True, None),
+        ("solve_us", 9, T.TYPE_UINT32, False, None),
+        ("reserved", 10, T.TYPE_UINT32, False, None),
+        ("type_name", 15, T.TYPE_STRING, False, None),
+    ]),
 ]
 
 

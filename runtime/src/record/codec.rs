@@ -10,7 +10,7 @@
 //! | `RgbdFrame` | `<topic>/color`, `<topic>/depth`, `<topic>/calibration` | `foxglove.RawImage` (`rgb8`, `16UC1`), `foxglove.CameraCalibration` |
 //! | `PointCloud` | `<topic>` (x, y, z, red, green, blue as float32) | `foxglove.PointCloud` |
 //! | `RobotState`, `RobotCommand` | `<topic>` (arm and hand joints by name) | `foxglove.JointStates` |
-//! | `ActionChunk`, `StreamSkew`, `CorrectionEvent` | `<topic>` | `dexflow.ActionChunk`, `dexflow.StreamSkew`, `dexflow.CorrectionEvent` |
+//! | `ActionChunk`, `StreamSkew`, `CorrectionEvent`, `RetargetStatus` | `<topic>` | `dexflow.ActionChunk`, `dexflow.StreamSkew`, `dexflow.CorrectionEvent`, `dexflow.RetargetStatus` |
 //!
 //! The fields a Foxglove schema has no place for travel in an [`Extension`] after the Foxglove
 //! message (see [`super::proto`]), so [`Decoder`] rebuilds every sample exactly
@@ -51,11 +51,13 @@ pub enum Kind {
     StreamSkew,
     /// [`CorrectionEvent`].
     CorrectionEvent,
+    /// [`RetargetStatus`].
+    RetargetStatus,
 }
 
 impl Kind {
     /// Every kind.
-    pub const ALL: [Kind; 9] = [
+    pub const ALL: [Kind; 10] = [
         Kind::Pose,
         Kind::HandJoints,
         Kind::Rgbd,
@@ -65,6 +67,7 @@ impl Kind {
         Kind::ActionChunk,
         Kind::StreamSkew,
         Kind::CorrectionEvent,
+        Kind::RetargetStatus,
     ];
 
     /// The runtime type name of the stream (what `dexflow topics` shows).
@@ -79,6 +82,7 @@ impl Kind {
             Kind::ActionChunk => message_type_name::<ActionChunk>(),
             Kind::StreamSkew => message_type_name::<StreamSkew>(),
             Kind::CorrectionEvent => message_type_name::<CorrectionEvent>(),
+            Kind::RetargetStatus => message_type_name::<RetargetStatus>(),
         }
     }
 
@@ -127,6 +131,7 @@ impl Kind {
             Kind::ActionChunk => main(dexflow_schema("dexflow.ActionChunk")),
             Kind::StreamSkew => main(dexflow_schema("dexflow.StreamSkew")),
             Kind::CorrectionEvent => main(dexflow_schema("dexflow.CorrectionEvent")),
+            Kind::RetargetStatus => main(dexflow_schema("dexflow.RetargetStatus")),
         }
     }
 }
@@ -241,6 +246,8 @@ pub enum Sample {
     StreamSkew(Box<StreamSkew>),
     /// Correction event.
     CorrectionEvent(CorrectionEvent),
+    /// Retargeting status.
+    RetargetStatus(RetargetStatus),
 }
 
 impl Sample {
@@ -256,6 +263,7 @@ impl Sample {
             Sample::ActionChunk(_) => Kind::ActionChunk,
             Sample::StreamSkew(_) => Kind::StreamSkew,
             Sample::CorrectionEvent(_) => Kind::CorrectionEvent,
+            Sample::RetargetStatus(_) => Kind::RetargetStatus,
         }
     }
 
@@ -271,6 +279,7 @@ impl Sample {
             Sample::ActionChunk(m) => &m.header,
             Sample::StreamSkew(m) => &m.header,
             Sample::CorrectionEvent(m) => &m.header,
+            Sample::RetargetStatus(m) => &m.header,
         }
     }
 
@@ -286,6 +295,7 @@ impl Sample {
             Sample::ActionChunk(m) => &mut m.header,
             Sample::StreamSkew(m) => &mut m.header,
             Sample::CorrectionEvent(m) => &mut m.header,
+            Sample::RetargetStatus(m) => &mut m.header,
         }
     }
 
@@ -668,6 +678,25 @@ pub fn encode(sample: &Sample, out: &mut Vec<Encoded>) {
             };
             out.push(encoded(Role::Main, h.capture_ns, h, m.encode_to_vec()));
         }
+        Sample::RetargetStatus(s) => {
+            let h = &s.header;
+            // Floats as packed `repeated float`: written as their bits, so NaN (with its payload)
+            // and -0.0 come back exactly.
+            let m = proto::RetargetStatus {
+                header: Some(header_of(h)),
+                fingertip_error_mm: s.fingertip_error_mm.iter().flatten().copied().collect(),
+                arm_position_error_mm: s.arm_position_error_mm.to_vec(),
+                arm_orientation_error_deg: s.arm_orientation_error_deg.to_vec(),
+                hand_flags: s.hand_flags.to_vec(),
+                arm_flags: s.arm_flags.to_vec(),
+                hand_iterations: s.hand_iterations.to_vec(),
+                arm_iterations: s.arm_iterations.to_vec(),
+                solve_us: s.solve_us,
+                reserved: s.reserved,
+                type_name: Kind::RetargetStatus.type_name(),
+            };
+            out.push(encoded(Role::Main, h.capture_ns, h, m.encode_to_vec()));
+        }
     }
 }
 
@@ -991,6 +1020,35 @@ impl Decoder {
                     targets: m.targets,
                     source: FrameName::new(&m.source),
                     note: FrameName::new(&m.note),
+                })))
+            }
+            (Kind::RetargetStatus, Role::Main) => {
+                let m: proto::RetargetStatus = parse("dexflow.RetargetStatus", data)?;
+                let want = self.kind.type_name();
+                if m.type_name != want {
+                    return Err(DecodeError::Invalid(format!(
+                        "type name `{}` where `{want}` was expected (a message cut short, or one of another stream)",
+                        m.type_name
+                    )));
+                }
+                let tips: [f32; 8] = array(&m.fingertip_error_mm, "fingertip errors")?;
+                Ok(Some(Sample::RetargetStatus(RetargetStatus {
+                    header: header_from(m.header)?,
+                    fingertip_error_mm: [
+                        array(&tips[..4], "fingertip errors")?,
+                        array(&tips[4..], "fingertip errors")?,
+                    ],
+                    arm_position_error_mm: array(&m.arm_position_error_mm, "arm position errors")?,
+                    arm_orientation_error_deg: array(
+                        &m.arm_orientation_error_deg,
+                        "arm orientation errors",
+                    )?,
+                    hand_flags: array(&m.hand_flags, "hand flags")?,
+                    arm_flags: array(&m.arm_flags, "arm flags")?,
+                    hand_iterations: array(&m.hand_iterations, "hand iterations")?,
+                    arm_iterations: array(&m.arm_iterations, "arm iterations")?,
+                    solve_us: m.solve_us,
+                    reserved: m.reserved,
                 })))
             }
             (k, r) => Err(DecodeError::Invalid(format!(

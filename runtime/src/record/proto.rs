@@ -176,6 +176,48 @@ pub struct CorrectionEvent {
     pub type_name: String,
 }
 
+/// What the retargeting IK achieved in one step.
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct RetargetStatus {
+    /// The sample header (origin = the oldest human sample the step used).
+    #[prost(message, optional, tag = "1")]
+    pub header: Option<Header>,
+    /// Remaining fingertip errors, mm, row major: left then right, each index, middle, ring,
+    /// thumb (8 values; NaN where the target was invalid).
+    #[prost(float, repeated, tag = "2")]
+    pub fingertip_error_mm: Vec<f32>,
+    /// Remaining flange position error, mm, left then right.
+    #[prost(float, repeated, tag = "3")]
+    pub arm_position_error_mm: Vec<f32>,
+    /// Remaining flange orientation error, degrees, left then right.
+    #[prost(float, repeated, tag = "4")]
+    pub arm_orientation_error_deg: Vec<f32>,
+    /// Hand flag bits, left then right: 1 invalid target, 2 unreached, 4 solver failed,
+    /// 8 collision.
+    #[prost(uint32, repeated, tag = "5")]
+    pub hand_flags: Vec<u32>,
+    /// Arm flag bits, left then right: 1 unreachable, 2 singular, 4 invalid target.
+    #[prost(uint32, repeated, tag = "6")]
+    pub arm_flags: Vec<u32>,
+    /// Hand IK iterations, left then right.
+    #[prost(uint32, repeated, tag = "7")]
+    pub hand_iterations: Vec<u32>,
+    /// Arm IK iterations, left then right.
+    #[prost(uint32, repeated, tag = "8")]
+    pub arm_iterations: Vec<u32>,
+    /// Wall time of the whole solve, microseconds.
+    #[prost(uint32, tag = "9")]
+    pub solve_us: u32,
+    /// Reserved word.
+    #[prost(uint32, tag = "10")]
+    pub reserved: u32,
+    /// The runtime type name (`dexflow.RetargetStatus.v1`). The highest field number, so it is
+    /// encoded last: the decoder requires it, so a message cut short anywhere, or one of another
+    /// stream, is refused. New fields take numbers below it.
+    #[prost(string, tag = "15")]
+    pub type_name: String,
+}
+
 fn field(
     name: &str,
     number: i32,
@@ -296,6 +338,22 @@ pub fn file_descriptor() -> FileDescriptorProto {
                     field("targets", 3, Type::Uint32, O, None),
                     field("source", 4, Type::String, O, None),
                     field("note", 5, Type::String, O, None),
+                    field("type_name", 15, Type::String, O, None),
+                ],
+            ),
+            message(
+                "RetargetStatus",
+                vec![
+                    msg("header", 1, "Header"),
+                    field("fingertip_error_mm", 2, Type::Float, R, None),
+                    field("arm_position_error_mm", 3, Type::Float, R, None),
+                    field("arm_orientation_error_deg", 4, Type::Float, R, None),
+                    field("hand_flags", 5, Type::Uint32, R, None),
+                    field("arm_flags", 6, Type::Uint32, R, None),
+                    field("hand_iterations", 7, Type::Uint32, R, None),
+                    field("arm_iterations", 8, Type::Uint32, R, None),
+                    field("solve_us", 9, Type::Uint32, O, None),
+                    field("reserved", 10, Type::Uint32, O, None),
                     field("type_name", 15, Type::String, O, None),
                 ],
             ),

@@ -18,6 +18,7 @@ pub fn port_kind(kind: Kind) -> Box<dyn PortKind> {
         Kind::ActionChunk => Box::new(FixedKind::<ActionChunk>::new()),
         Kind::StreamSkew => Box::new(FixedKind::<StreamSkew>::new()),
         Kind::CorrectionEvent => Box::new(FixedKind::<CorrectionEvent>::new()),
+        Kind::RetargetStatus => Box::new(FixedKind::<RetargetStatus>::new()),
     }
 }
 
@@ -49,6 +50,7 @@ pub unsafe fn take(kind: Kind, raw: &RawSample) -> Sample {
             Kind::CorrectionEvent => {
                 Sample::CorrectionEvent(*(raw.fixed as *const CorrectionEvent))
             }
+            Kind::RetargetStatus => Sample::RetargetStatus(*(raw.fixed as *const RetargetStatus)),
         }
     }
 }
@@ -93,5 +95,6 @@ pub fn publish(port: &mut dyn OutputPort, sample: &Sample) -> Result<(), SendFai
         Sample::ActionChunk(m) => fixed(port, &**m),
         Sample::StreamSkew(m) => fixed(port, &**m),
         Sample::CorrectionEvent(m) => fixed(port, m),
+        Sample::RetargetStatus(m) => fixed(port, m),
     }
 }

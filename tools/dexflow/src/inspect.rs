@@ -299,6 +299,7 @@ fn watch(
         ActionChunk,
         StreamSkew,
         CorrectionEvent,
+        RetargetStatus,
         NodeStats
     );
     slice!(RgbdFrame, PointCloud, dexflow_operators::diagnostics::Blob);

@@ -1,5 +1,6 @@
 //! `dexflow`: check, run and inspect dataflow graphs.
 
+mod bench_ik;
 mod bench_record;
 mod inspect;
 mod mcap_tools;
@@ -187,6 +188,25 @@ enum BenchCmd {
         /// Keep the recorded files.
         #[arg(long)]
         keep: bool,
+    },
+    /// The retargeting IK (fingertips and arms) against PyBullet's IK run the way DexCap ran it,
+    /// on the same target sets: solve time and fingertip error, in one run.
+    Ik {
+        /// Poses per set.
+        #[arg(long, default_value_t = 1000)]
+        poses: usize,
+        /// Seed of the target sets.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Skip the PyBullet baseline.
+        #[arg(long)]
+        no_pybullet: bool,
+        /// The Python interpreter that has pybullet (tools/setup.sh installs it).
+        #[arg(long, default_value = "python3")]
+        python: String,
+        /// Also write the figures as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
 }
 
@@ -505,6 +525,25 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 loop_node,
                 keep,
                 node_exe: std::env::current_exe().context("cannot find the dexflow executable")?,
+            })?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Bench {
+            what:
+                BenchCmd::Ik {
+                    poses,
+                    seed,
+                    no_pybullet,
+                    python,
+                    json,
+                },
+        } => {
+            bench_ik::run(bench_ik::Options {
+                poses,
+                seed,
+                pybullet: !no_pybullet,
+                python,
+                json,
             })?;
             Ok(ExitCode::SUCCESS)
         }

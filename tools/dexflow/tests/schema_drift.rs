@@ -39,6 +39,7 @@ fn layouts_json_lists_every_message_type() {
         "dexflow.RobotState.v1",
         "dexflow.ActionChunk.v1",
         "dexflow.CorrectionEvent.v1",
+        "dexflow.RetargetStatus.v1",
     ] {
         assert!(names.contains(&t), "{t} missing from {names:?}");
     }
