@@ -9,5 +9,6 @@ pub mod robots;
 pub mod urdf;
 
 pub use model::{Iso, LinkId, Model, ModelError};
+pub mod alloc_count;
 pub mod arm_ik;
 pub mod hand_ik;

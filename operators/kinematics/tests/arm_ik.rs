@@ -5,6 +5,7 @@
 use std::collections::BTreeMap;
 
 use dexflow_kinematics::Iso;
+use dexflow_kinematics::alloc_count::{CountingAllocator, allocations};
 use dexflow_kinematics::arm_ik::{
     ARM_DOF, ArmIk, ArmIkConfig, ArmIkError, ArmSolution, ArmStatus, MountOffset,
 };
@@ -791,40 +792,8 @@ fn a_model_without_seven_joints_is_refused() {
     }
 }
 
-/// Counts heap allocations per thread, so a test can check that solving allocates nothing (the
-/// other tests, on other threads, do not disturb the count).
-struct CountingAllocator;
-
-thread_local! {
-    static ALLOCATIONS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
-}
-
-// SAFETY: every call is forwarded unchanged to the system allocator.
-unsafe impl std::alloc::GlobalAlloc for CountingAllocator {
-    unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
-        ALLOCATIONS.with(|c| c.set(c.get() + 1));
-        // SAFETY: the caller's contract is the system allocator's.
-        unsafe { std::alloc::System.alloc(layout) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
-        // SAFETY: as above.
-        unsafe { std::alloc::System.dealloc(ptr, layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: std::alloc::Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.with(|c| c.set(c.get() + 1));
-        // SAFETY: as above.
-        unsafe { std::alloc::System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
 static ALLOCATOR: CountingAllocator = CountingAllocator;
-
-fn allocations() -> u64 {
-    ALLOCATIONS.with(|c| c.get())
-}
 
 #[test]
 fn solving_allocates_nothing() {

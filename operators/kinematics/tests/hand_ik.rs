@@ -11,6 +11,7 @@
 //! says which); run them with `cargo test -p dexflow-kinematics --test hand_ik -- --ignored`.
 //! No test asserts a duration.
 
+use dexflow_kinematics::alloc_count::{CountingAllocator, allocations};
 use dexflow_kinematics::hand_ik::{HandIk, HandIkConfig, HandSolution, N, UNREACHED_MM, flags};
 use dexflow_kinematics::robots::{FINGER_JOINTS, HandSide, LEFT_REVERSED_JOINTS, LeapHand};
 use glam::DVec3;
@@ -956,4 +957,52 @@ fn left_hand_solve_independent_mirrors_the_right() {
         failures.len(),
         failures.join("\n")
     );
+}
+
+#[global_allocator]
+static ALLOCATOR: CountingAllocator = CountingAllocator;
+
+/// A solve on the real-time path allocates nothing of dexflow's own once the solver is set up:
+/// streamed, bounded, through collisions and with invalid targets. clarabel 0.11 itself makes
+/// one or two small allocations per QP solve (its tree of timers is cleared and rebuilt on each
+/// call), so the count is held to at most two per iteration the solve reports.
+#[test]
+fn solving_allocates_nothing_but_clarabels_timers() {
+    for side in SIDES {
+        let mut ik = solver(side, HandIkConfig::default());
+        let mut rng = Rng(0xa110c);
+        let q = rng.pose(&ik);
+        let reachable = ik.tips(&q);
+        let mut together = reachable;
+        together[1] = together[0];
+        let mut broken = reachable;
+        broken[2] = DVec3::NAN;
+        let far = [DVec3::new(0.5, 0.5, 0.5); 4];
+        let mut last = ik.hand().rest;
+        // The counter counts.
+        let before = allocations();
+        std::hint::black_box(vec![0u8; 16]);
+        assert!(allocations() > before);
+        let (mut allocated, mut iterations) = (0, 0);
+        // Twice over: the first pass also warms the QPs of every collision-row count it meets.
+        for pass in 0..2 {
+            for targets in [&reachable, &together, &broken, &far, &reachable] {
+                for bound in [f64::INFINITY, 0.1] {
+                    let before = allocations();
+                    let sol = ik.solve_within(targets, &last, bound);
+                    if pass == 1 {
+                        allocated += allocations() - before;
+                        iterations += u64::from(sol.iterations);
+                    }
+                    last = sol.q;
+                }
+            }
+        }
+        println!("{side:?}: {allocated} allocations in {iterations} QP iterations");
+        assert!(
+            allocated <= 2 * iterations,
+            "{side:?}: {allocated} allocations in {iterations} QP iterations"
+        );
+        assert!(last.iter().all(|v| v.is_finite()));
+    }
 }
