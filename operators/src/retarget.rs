@@ -482,10 +482,6 @@ impl Operator for Retarget {
     }
 
     fn step(&mut self, ctx: &mut Ctx<'_>) -> Result<Step, StepError> {
-        if self.hand_ik.is_none() {
-            self.start()
-                .map_err(|_| StepError::Fault("retarget: the IK could not be set up"))?;
-        }
         let (Some(hand_ik), Some(arm_ik)) = (self.hand_ik.as_mut(), self.arm_ik.as_mut()) else {
             return Err(StepError::Fault("retarget: the IK is not set up"));
         };

@@ -1066,27 +1066,7 @@ fn nan_and_stale_inputs_hold() {
             c.header.capture_ns, now,
             "{when}: the newest sample is the left one"
         );
-        if k < stale_from {
-            assert!(
-                s.fingertip_error_mm[1].iter().all(|e| e.is_finite()),
-                "{when}: still recent"
-            );
-            assert_eq!(
-                s.hand_flags[1] & retarget_hand_flags::INVALID_TARGET,
-                0,
-                "{when}"
-            );
-            assert_eq!(
-                s.arm_flags[1] & retarget_arm_flags::INVALID_TARGET,
-                0,
-                "{when}"
-            );
-            assert_eq!(
-                c.header.origin_ns,
-                at(last_right),
-                "{when}: the oldest sample used"
-            );
-        } else if k < resume as usize {
+        if k >= stale_from && k < resume as usize {
             assert_eq!(
                 s.hand_flags[1],
                 retarget_hand_flags::INVALID_TARGET,
@@ -1112,9 +1092,10 @@ fn nan_and_stale_inputs_hold() {
                 "{when}: the stale side's stamps are not used"
             );
         } else {
+            // Recent, or resumed: the right side is solved again.
             assert!(
                 s.fingertip_error_mm[1].iter().all(|e| e.is_finite()),
-                "{when}: resumed"
+                "{when}: recent"
             );
             assert_eq!(
                 s.hand_flags[1] & retarget_hand_flags::INVALID_TARGET,
@@ -1126,6 +1107,13 @@ fn nan_and_stale_inputs_hold() {
                 0,
                 "{when}"
             );
+            if k < stale_from {
+                assert_eq!(
+                    c.header.origin_ns,
+                    at(last_right),
+                    "{when}: the oldest sample used"
+                );
+            }
         }
     }
     // The left hand kept moving while the right one held.

@@ -414,18 +414,13 @@ impl Model {
     /// [`fk`](Self::fk): `jac[k]` is d point / d q_k (zero for joints not on the link's path).
     pub fn point_jacobian(&self, poses: &[Iso], link: LinkId, point: DVec3, jac: &mut [DVec3]) {
         jac.iter_mut().for_each(|c| *c = DVec3::ZERO);
-        let mut at = Some(link);
-        while let Some(l) = at {
-            match self.links[l].motion {
-                Motion::Fixed => {}
-                Motion::Revolute { q, axis } => {
-                    let a = poses[l].r * axis;
-                    jac[q] = a.cross(point - poses[l].t);
-                }
-                Motion::Prismatic { q, axis } => jac[q] = poses[l].r * axis,
-            }
-            at = self.links[l].parent;
-        }
+        self.joints_to(poses, link, |k, axis, origin, revolute| {
+            jac[k] = if revolute {
+                axis.cross(point - origin)
+            } else {
+                axis
+            };
+        });
     }
 
     /// The geometric Jacobian of `link`'s frame at a point `point` (root frame): `lin[k]` the linear
@@ -440,30 +435,33 @@ impl Model {
     ) {
         lin.iter_mut().for_each(|c| *c = DVec3::ZERO);
         ang.iter_mut().for_each(|c| *c = DVec3::ZERO);
-        let mut at = Some(link);
-        while let Some(l) = at {
+        self.joints_to(poses, link, |k, axis, origin, revolute| {
+            if revolute {
+                lin[k] = axis.cross(point - origin);
+                ang[k] = axis;
+            } else {
+                lin[k] = axis;
+            }
+        });
+    }
+
+    /// Calls `f(joint, axis, origin, revolute)` for every movable joint between the root and
+    /// `link`, with its axis and position in the root frame (from `poses`).
+    #[inline]
+    fn joints_to(&self, poses: &[Iso], link: LinkId, mut f: impl FnMut(usize, DVec3, DVec3, bool)) {
+        for &l in &self.paths[link] {
             match self.links[l].motion {
                 Motion::Fixed => {}
-                Motion::Revolute { q, axis } => {
-                    let a = poses[l].r * axis;
-                    lin[q] = a.cross(point - poses[l].t);
-                    ang[q] = a;
-                }
-                Motion::Prismatic { q, axis } => lin[q] = poses[l].r * axis,
+                Motion::Revolute { q, axis } => f(q, poses[l].r * axis, poses[l].t, true),
+                Motion::Prismatic { q, axis } => f(q, poses[l].r * axis, poses[l].t, false),
             }
-            at = self.links[l].parent;
         }
     }
 
     /// Whether joint `j` moves `link` (lies on the path from the root to it).
     pub fn moves(&self, j: usize, link: LinkId) -> bool {
-        let mut at = Some(link);
-        while let Some(l) = at {
-            if self.joint_of(l) == Some(j) {
-                return true;
-            }
-            at = self.links[l].parent;
-        }
-        false
+        self.paths[link]
+            .iter()
+            .any(|&l| self.joint_of(l) == Some(j))
     }
 }
