@@ -113,9 +113,9 @@ fn base_orientation() -> [f64; 4] {
 /// negated), from [`calibrate_finger_offsets`] on the simulated rig's script (the right hand
 /// grasping gives the fingers', the left hand's thumb the thumb's); the tests recompute them.
 pub const RIGHT_FINGER_OFFSETS: [[f64; 3]; 4] = [
-    [0.0059, -0.0034, -0.0304],
-    [-0.0049, -0.0006, -0.0228],
-    [0.0024, 0.0025, -0.0273],
+    [-0.0029, -0.0026, -0.0316],
+    [-0.0170, 0.0010, -0.0246],
+    [-0.0061, 0.0013, -0.0291],
     [-0.0522, -0.0258, -0.0103],
 ];
 

@@ -626,13 +626,13 @@ const FINGERTIP_BOUNDS: [[[f64; 3]; 4]; 2] = [
         [0.5, 1.0, 2.0],
         [1.0, 2.0, 3.0],
     ],
-    // right (measured with the velocity bound: index 0.00 / 9.1 / 16.7, middle 0.89 / 12.3 / 22.8,
-    // ring 0.00 / 8.9 / 19.9, thumb 19.1 / 39.5 / 147; the maxima are branch changes of the thumb
-    // taken at the hand's velocity limit, which pass through poses far from the target)
+    // right (measured with the velocity bound: index 0.10 / 0.22 / 4.3, middle 0.04 / 0.08 / 1.4,
+    // ring 0.13 / 0.24 / 2.3, thumb 14.2 / 39.0 / 142; the thumb's maxima are branch changes taken
+    // at the hand's velocity limit, which pass through poses far from the target for a few ticks)
     [
-        [2.0, 12.0, 22.0],
-        [3.0, 16.0, 30.0],
-        [2.0, 12.0, 26.0],
+        [1.0, 2.0, 15.0],
+        [1.0, 2.0, 15.0],
+        [1.0, 2.0, 15.0],
         [25.0, 52.0, 190.0],
     ],
 ];

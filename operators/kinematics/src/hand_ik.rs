@@ -11,10 +11,17 @@
 //! ```
 //!
 //! where `e_i` is fingertip i's error, `n_k` the contact normal of capsule pair k at distance `d_k`,
-//! and `s_k` an elastic slack (heavily penalised) that keeps the QP feasible when fingers already
-//! touch. Lengths are in millimetres inside the QP, so its data are well scaled. The damping term
-//! does not bias the converged answer; the rest term does, slightly, so its default weight is small.
-//! The QP's structure is fixed, so clarabel's solver is set up once and only its data are updated.
+//! and `s_k` an elastic slack (heavily penalised) that keeps the QP feasible when fingers are
+//! already closer than `d_min`; otherwise `x = 0` is feasible and the QP has no slacks. Lengths are
+//! in millimetres inside the QP, so its data are well scaled. The damping term does not bias the
+//! converged answer; the rest term does, slightly, so its default weight is small. The QP's
+//! structure is fixed for a number of constrained pairs, with or without slacks, so clarabel's
+//! solver is set up once for each and only its data are updated.
+//!
+//! A step is checked against the real clearance and must lower the cost, unless it moves fingers
+//! that are too close apart. A solve that leaves a fingertip more than [`RESEED_MM`] off seeds
+//! that finger again on its own and solves once more from there (its branch was stopped by a limit
+//! or another finger where the target's pose goes on).
 
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
@@ -47,7 +54,8 @@ pub struct HandIkConfig {
     pub damping: f64,
     /// Largest change of one joint in one iteration, rad.
     pub max_step: f64,
-    /// Iterations per solve.
+    /// QP iterations per solve; a solve that seeds a stuck finger again runs up to half as many
+    /// again from the new seed.
     pub max_iterations: u32,
     /// Stop when no joint moves more than this in an iteration, rad.
     pub step_tolerance: f64,
@@ -66,7 +74,7 @@ impl Default for HandIkConfig {
         HandIkConfig {
             tip_weights: [1.0; 4],
             rest_weight: 0.01,
-            damping: 0.5,
+            damping: 1.0,
             max_step: 1.0,
             max_iterations: 20,
             step_tolerance: 1e-4,
@@ -94,6 +102,11 @@ pub mod flags {
 
 /// A fingertip counts as unreached beyond this error, mm.
 pub const UNREACHED_MM: f64 = 5.0;
+/// A warm-started solve (`solve`, `solve_within`, and the solves inside `solve_independent`)
+/// seeds a finger again on its own when it ends farther than this from its target, mm.
+pub const RESEED_MM: f64 = 0.5;
+/// Seeds tried per finger by that re-seeding (the rest pose and fixed random joint values).
+const RESEEDS: usize = 6;
 
 /// The result of one solve.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -102,7 +115,7 @@ pub struct HandSolution {
     pub q: [f64; N],
     /// Remaining fingertip errors, mm: index, middle, ring, thumb (NaN for an invalid target).
     pub errors_mm: [f64; 4],
-    /// Iterations run.
+    /// QP iterations run, those of a re-seeded solve included.
     pub iterations: u32,
     /// [`flags`].
     pub flags: u32,
@@ -142,16 +155,23 @@ struct Active {
     distance: f64,
 }
 
-// Variable layout: x[0..16] joint steps, x[16..16+k] slacks of the k constrained pairs.
-// Row layout: 0..16 upper bounds, 16..32 lower bounds, 32..32+k collision rows, then k slack rows
-// (-s <= 0). One QP per k, so no QP carries rows it does not need.
+// Variable layout: x[0..16] joint steps, then (elastic QPs only) x[16..16+k] the slacks of the k
+// constrained pairs. Row layout: 0..16 upper bounds, 16..32 lower bounds, 32..32+k collision rows,
+// then (elastic only) k slack rows (-s <= 0). One QP per k, with and without slacks, so no QP
+// carries rows it does not need: the slacks are needed only when a pair is already closer than
+// `min_distance` (otherwise x = 0 satisfies every row), and they slow the interior point down.
 const ROW_COLL: usize = 2 * N;
 const RHO1: f64 = 1e3;
 const RHO2: f64 = 1e4;
+/// An accepted step that lowers the cost by less than this fraction ends the solve.
+const STALL: f64 = 1e-2;
 
-/// The QP with `k` collision rows: clarabel's solver (set up once) and its data.
+/// The QP with `k` collision rows, elastic (with slacks) or not: clarabel's solver (set up once)
+/// and its data.
 struct Qp {
     k: usize,
+    /// Slack variables: `k` when elastic, else 0.
+    ns: usize,
     solver: DefaultSolver<f64>,
     p_values: Vec<f64>,
     a_values: Vec<f64>,
@@ -160,9 +180,10 @@ struct Qp {
 }
 
 impl Qp {
-    fn new(k: usize) -> Qp {
-        let nv = N + k;
-        let nrows = 2 * N + 2 * k;
+    fn new(k: usize, elastic: bool) -> Qp {
+        let ns = if elastic { k } else { 0 };
+        let nv = N + ns;
+        let nrows = 2 * N + k + ns;
         // P, upper triangle: one dense 4x4 block per finger (a fingertip depends on its own
         // finger's joints only), then a diagonal for the slacks.
         let mut colptr = vec![0];
@@ -203,6 +224,7 @@ impl Qp {
             .expect("the fingertip QP is well formed");
         Qp {
             k,
+            ns,
             solver,
             p_values: p.nzval.clone(),
             a_values: a.nzval.clone(),
@@ -245,7 +267,10 @@ impl HandIk {
         let pairs = candidate_pairs(&hand);
         let poses = vec![Iso::IDENTITY; hand.model.link_count()];
         HandIk {
-            qps: (0..=MAX_PAIRS).map(Qp::new).collect(),
+            qps: (0..=MAX_PAIRS)
+                .map(|k| Qp::new(k, false))
+                .chain((0..=MAX_PAIRS).map(|k| Qp::new(k, true)))
+                .collect(),
             poses,
             jac: [[DVec3::ZERO; N]; 4],
             pairs,
@@ -323,86 +348,21 @@ impl HandIk {
                 flag |= flags::INVALID_TARGET;
             }
         }
-        let mut iterations = 0;
-        // Levenberg-Marquardt: a step that makes the fingertips worse (the linearisation
-        // overshot, as it does for targets out of reach) is refused and the damping raised; an
-        // accepted step lowers it again. Steps shaped by collision rows are always taken: moving
-        // fingers apart may cost tip error.
-        let mut damping = self.config.damping;
-        self.hand.model.fk(&q, &mut self.poses);
-        let mut cost = self.cost(&q, targets, &valid);
-        let collide = self.config.self_collision;
-        // The clearance at q, kept across iterations (q only changes through accepted steps).
-        let mut clear_now = if collide {
-            self.closest_pair_distance()
-        } else {
-            f64::INFINITY
-        };
-        while iterations < self.config.max_iterations {
-            let errs = self.tip_errors(targets, &valid);
-            if errs
-                .iter()
-                .zip(valid)
-                .all(|(e, v)| !v || *e <= self.config.error_tolerance)
-                && clear_now >= self.config.min_distance - 1e-3
-            {
-                break;
-            }
-            iterations += 1;
-            let Some((x, used_slack, rows)) = self.step(&q, targets, &valid, damping) else {
-                flag |= flags::SOLVER_FAILED;
-                break;
-            };
-            // The linearised collision rows only see pairs within the activation distance, and
-            // a long step can still carry fingers through each other: a step that leaves the
-            // fingers closer than both `min_distance` and where they were is halved until it
-            // does not (up to 3 times), else refused like a step that made things worse.
-            let floor = clear_now.min(self.config.min_distance) - 1e-3;
-            let mut next = q;
-            let mut moved = 0.0f64;
-            let mut fraction = 1.0;
-            let mut next_cost = f64::INFINITY;
-            let mut clear_ok = false;
-            let mut clear_next = clear_now;
-            for _ in 0..4 {
-                moved = 0.0;
-                for ((n, qi), xi) in next.iter_mut().zip(&q).zip(x) {
-                    *n = qi + xi * fraction;
-                    moved = moved.max((xi * fraction).abs());
-                }
-                for (v, (lo, hi)) in next.iter_mut().zip(self.box_lo.iter().zip(&self.box_hi)) {
-                    *v = v.clamp(*lo, *hi);
-                }
-                self.hand.model.fk(&next, &mut self.poses);
-                clear_next = if collide {
-                    self.closest_pair_distance()
-                } else {
-                    f64::INFINITY
-                };
-                clear_ok = clear_next >= floor;
-                if clear_ok {
-                    next_cost = self.cost(&next, targets, &valid);
-                    break;
-                }
-                fraction *= 0.5;
-            }
-            if clear_ok && (rows > 0 || next_cost <= cost) {
-                if used_slack {
-                    flag |= flags::COLLISION;
-                }
-                q = next;
-                cost = next_cost;
-                clear_now = clear_next;
-                damping = (damping / 3.0).max(self.config.damping);
-                if moved < self.config.step_tolerance {
-                    break;
-                }
-            } else {
-                self.hand.model.fk(&q, &mut self.poses);
-                damping *= 10.0;
-                if damping > 1e9 {
-                    break;
-                }
+        let (mut q, mut iterations, run_flags, cost, clear) =
+            self.sqp(q, targets, &valid, self.config.max_iterations);
+        flag |= run_flags;
+        // A finger left far from its target is on an IK branch that cannot follow it (stopped by
+        // a joint limit or by another finger, where the target's own pose goes on): it is seeded
+        // again on its own, and the whole hand solved from there; the better answer is kept (a
+        // clear one before one in collision: the re-seeded solve starts clear and stays so).
+        if let Some(alt) = self.reseed_stuck(&q, targets, &valid) {
+            let budget = self.config.max_iterations.div_ceil(2);
+            let (q2, it2, flags2, cost2, _) = self.sqp(alt, targets, &valid, budget);
+            iterations = iterations.saturating_add(it2);
+            let colliding = self.config.self_collision && clear < self.config.min_distance - 1e-3;
+            if cost2 < cost || colliding {
+                q = q2;
+                flag = (flag & !(flags::SOLVER_FAILED | flags::COLLISION)) | flags2;
             }
         }
         self.hand.model.fk(&q, &mut self.poses);
@@ -429,11 +389,203 @@ impl HandIk {
         }
     }
 
+    /// The SQP from `q` (within the current box), at most `max_iterations` QPs: the final joints,
+    /// the QPs run, the flags raised (SOLVER_FAILED, COLLISION), the final cost and clearance.
+    fn sqp(
+        &mut self,
+        mut q: [f64; N],
+        targets: &[DVec3; 4],
+        valid: &[bool; 4],
+        max_iterations: u32,
+    ) -> ([f64; N], u32, u32, f64, f64) {
+        let valid = *valid;
+        let mut iterations = 0;
+        let mut flag = 0;
+        // Levenberg-Marquardt: a step that makes the fingertips worse (the linearisation
+        // overshot, as it does for targets out of reach) is refused and the damping raised; an
+        // accepted step lowers it again.
+        let mut damping = self.config.damping;
+        self.hand.model.fk(&q, &mut self.poses);
+        let mut cost = self.cost(&q, targets, &valid);
+        let collide = self.config.self_collision;
+        // The clearance at q, kept across iterations (q only changes through accepted steps).
+        let mut clear_now = if collide {
+            self.closest_pair_distance()
+        } else {
+            f64::INFINITY
+        };
+        // The clearance no step may go below: `min_distance`, or where the fingers were if they
+        // were closer (less a micrometre for rounding); it only rises, so contact cannot creep in.
+        let mut floor = clear_now.min(self.config.min_distance) - 1e-3;
+        while iterations < max_iterations {
+            let errs = self.tip_errors(targets, &valid);
+            if errs
+                .iter()
+                .zip(valid)
+                .all(|(e, v)| !v || *e <= self.config.error_tolerance)
+                && clear_now >= self.config.min_distance - 1e-3
+            {
+                break;
+            }
+            iterations += 1;
+            let Some((x, used_slack, rows)) = self.step(&q, targets, &valid, damping) else {
+                flag |= flags::SOLVER_FAILED;
+                break;
+            };
+            // The linearised collision rows only see pairs within the activation distance, and
+            // a long step can still carry fingers through each other: a step that leaves the
+            // fingers below the floor is halved until it does not (up to 3 times), else refused
+            // like a step that made things worse.
+            let mut next = q;
+            let mut moved = 0.0f64;
+            let mut full = 0.0f64;
+            let mut fraction = 1.0;
+            let mut next_cost = f64::INFINITY;
+            let mut clear_ok = false;
+            let mut clear_next = clear_now;
+            for halving in 0..4 {
+                moved = 0.0;
+                for (((n, qi), xi), (lo, hi)) in next
+                    .iter_mut()
+                    .zip(&q)
+                    .zip(x)
+                    .zip(self.box_lo.iter().zip(&self.box_hi))
+                {
+                    *n = (qi + xi * fraction).clamp(*lo, *hi);
+                    moved = moved.max((*n - qi).abs());
+                }
+                if halving == 0 {
+                    full = moved;
+                }
+                self.hand.model.fk(&next, &mut self.poses);
+                clear_next = if collide {
+                    self.closest_pair_distance()
+                } else {
+                    f64::INFINITY
+                };
+                clear_ok = clear_next >= floor;
+                if clear_ok {
+                    next_cost = self.cost(&next, targets, &valid);
+                    break;
+                }
+                fraction *= 0.5;
+            }
+            // A step is taken when it lowers the cost, or when it moves fingers that are too close
+            // apart (leaving a collision may cost tip error). A step shaped by collision rows
+            // between fingers that are clear anyway must lower the cost like any other: taking it
+            // regardless lets the SQP cycle between two steps.
+            let escaping = clear_now < self.config.min_distance - 1e-3 && clear_next > clear_now;
+            if clear_ok && (next_cost <= cost || (rows > 0 && escaping)) {
+                if used_slack {
+                    flag |= flags::COLLISION;
+                }
+                q = next;
+                let gain = cost - next_cost;
+                cost = next_cost;
+                clear_now = clear_next;
+                floor = floor.max(clear_now.min(self.config.min_distance) - 1e-3);
+                // Converged: the joints stopped, or the cost did (a fingertip held off its target
+                // by a limit or another finger) with the fingers clear of each other.
+                let stalled = gain >= 0.0
+                    && gain <= STALL * cost
+                    && clear_now >= self.config.min_distance - 1e-3;
+                damping = (damping / 3.0).max(self.config.damping);
+                if moved < self.config.step_tolerance || stalled {
+                    break;
+                }
+            } else {
+                self.hand.model.fk(&q, &mut self.poses);
+                damping *= 10.0;
+                // Refused steps too short to matter: no better point nearby.
+                if damping > 1e9 || full < self.config.step_tolerance {
+                    break;
+                }
+            }
+        }
+        (q, iterations, flag, cost, clear_now)
+    }
+
+    /// When some finger ended farther than [`RESEED_MM`] from its target, seeds every finger
+    /// farther than a fifth of that again, on its own (two fingers pressed against each other
+    /// share the error): a bound-constrained Gauss-Newton within the current box from the rest
+    /// pose, then from fixed random joint values, keeping the seed that leaves the most clearance.
+    /// Returns the new seed when some finger got at least twice as close and the new seed's
+    /// fingers are clear of each other.
+    fn reseed_stuck(
+        &mut self,
+        q: &[f64; N],
+        targets: &[DVec3; 4],
+        valid: &[bool; 4],
+    ) -> Option<[f64; N]> {
+        self.hand.model.fk(q, &mut self.poses);
+        let errs = self.tip_errors(targets, valid);
+        if errs.iter().all(|e| *e <= RESEED_MM) {
+            return None;
+        }
+        let mut seed = *q;
+        let mut changed = false;
+        let mut rng = 0x005e_ed0f_5709_u64;
+        let enough = self.config.min_distance + 0.5;
+        let horizon = (enough + 1.0) as f32;
+        for f in 0..4 {
+            // A finger whose joints cannot move (a zero motion bound) cannot be seeded again.
+            let pinned = FINGER_JOINTS[f]
+                .iter()
+                .all(|&j| self.box_hi[j] - self.box_lo[j] < 1e-9);
+            if !valid[f] || pinned || errs[f] <= RESEED_MM / 5.0 {
+                continue;
+            }
+            // Among the seeds that bring the finger at least twice as close, the one leaving the
+            // most clearance to the other fingers; enough clearance ends the search.
+            let mut best: Option<(f64, [f64; N])> = None;
+            for s in 0..RESEEDS {
+                let mut t = seed;
+                if s == 0 {
+                    for &j in &FINGER_JOINTS[f] {
+                        t[j] = self.hand.rest[j].clamp(self.box_lo[j], self.box_hi[j]);
+                    }
+                } else {
+                    self.randomise_finger(f, &mut t, &mut rng);
+                }
+                if self.finger_gauss_newton(f, targets[f], &mut t, 40) * 1e3 > errs[f] * 0.5 {
+                    continue;
+                }
+                let clear = if self.config.self_collision {
+                    self.hand.model.fk(&t, &mut self.poses);
+                    self.closest_pair_where(|a, b| a == f || b == f, horizon).0
+                } else {
+                    f64::INFINITY
+                };
+                if best.is_none_or(|(c, _)| clear > c) {
+                    best = Some((clear, t));
+                }
+                if clear >= enough {
+                    break;
+                }
+            }
+            if let Some((_, t)) = best {
+                for &j in &FINGER_JOINTS[f] {
+                    seed[j] = t[j];
+                }
+                changed = true;
+            }
+        }
+        if !changed {
+            return None;
+        }
+        if self.config.self_collision && self.clearance(&seed) < self.config.min_distance {
+            return None;
+        }
+        Some(seed)
+    }
+
     /// Solves an independent pose (no previous solution to start from). Each finger is first
     /// seeded on its own, without the collision constraints: a projected damped Gauss-Newton from
     /// the rest pose and from `seeds` deterministic joint values spread over the limits, keeping
     /// the closest. The QP then solves the whole hand from the combined seed, with collisions.
     pub fn solve_independent(&mut self, targets: &[DVec3; 4], seeds: u32) -> HandSolution {
+        self.box_lo.copy_from_slice(self.hand.model.lower());
+        self.box_hi.copy_from_slice(self.hand.model.upper());
         let mut seed = self.hand.rest;
         let mut rng = 0x2545_f491_4f6c_dd1du64;
         for f in 0..4 {
@@ -519,12 +671,12 @@ impl HandIk {
         sol
     }
 
-    /// Random joint values for finger `f`, within the limits. The left hand draws the mirror
+    /// Random joint values for finger `f`, within the current box (the limits, or narrower). The left hand draws the mirror
     /// image of the right's (its reversed joints from the other end), so both hands try the same
     /// seeds and find mirrored answers.
     fn randomise_finger(&self, f: usize, q: &mut [f64; N], rng: &mut u64) {
         for &j in &FINGER_JOINTS[f] {
-            let (lo, hi) = (self.hand.model.lower()[j], self.hand.model.upper()[j]);
+            let (lo, hi) = (self.box_lo[j], self.box_hi[j]);
             let mut u = unit(rng);
             if self.hand.side == HandSide::Left && LEFT_REVERSED_JOINTS.contains(&j) {
                 u = 1.0 - u;
@@ -533,8 +685,8 @@ impl HandIk {
         }
     }
 
-    /// Projected damped Gauss-Newton on one finger's four joints (the others stay); returns the
-    /// remaining error, metres.
+    /// Projected damped Gauss-Newton on one finger's four joints (the others stay), within the
+    /// current box; returns the remaining error, metres.
     fn finger_gauss_newton(
         &mut self,
         f: usize,
@@ -600,7 +752,7 @@ impl HandIk {
                     let c = Vector3::new(cols[k].x, cols[k].y, cols[k].z);
                     let d = (c.dot(&y) + pull[k] - c.dot(&z))
                         .clamp(-self.config.max_step, self.config.max_step);
-                    let (lo, hi) = (self.hand.model.lower()[j], self.hand.model.upper()[j]);
+                    let (lo, hi) = (self.box_lo[j], self.box_hi[j]);
                     if q[j] + d > hi || q[j] + d < lo {
                         step[k] = (q[j] + d).clamp(lo, hi) - q[j];
                         free[k] = false;
@@ -615,12 +767,12 @@ impl HandIk {
             }
             let mut moved = 0.0f64;
             for (k, &j) in joints.iter().enumerate() {
-                let next =
-                    (q[j] + step[k]).clamp(self.hand.model.lower()[j], self.hand.model.upper()[j]);
+                let next = (q[j] + step[k]).clamp(self.box_lo[j], self.box_hi[j]);
                 moved = moved.max((next - q[j]).abs());
                 q[j] = next;
             }
-            if moved < 1e-3 && err < 1e-6 {
+            // On the target, or stopped (a target out of reach, or a joint on the box).
+            if (moved < 1e-3 && err < 1e-6) || moved < 1e-7 {
                 break;
             }
         }
@@ -789,11 +941,14 @@ impl HandIk {
                 .sort_unstable_by(|a, b| a.distance.total_cmp(&b.distance));
             self.active.truncate(MAX_PAIRS);
         }
-        let qp = &mut self.qps[self.active.len()];
-        let k = qp.k;
+        // Elastic only when some pair is already too close (a negative bound): otherwise x = 0
+        // satisfies every row and no slack is needed.
+        let elastic = self.active.iter().any(|a| a.bound < 0.0);
+        let qp = &mut self.qps[self.active.len() + usize::from(elastic) * (MAX_PAIRS + 1)];
+        let (k, ns) = (qp.k, qp.ns);
         // Objective: P (upper triangle, column by column) and the linear term.
         let mut at = 0;
-        for col in 0..N + k {
+        for col in 0..N + ns {
             if col < N {
                 // Only the column's own finger contributes (its block of P).
                 let f = col / 4;
@@ -818,7 +973,7 @@ impl HandIk {
             let g = -w * self.jac[f][j].dot(err[f]) + cfg.rest_weight * (qj - rest);
             qp.q_lin[j] = 2.0 * g;
         }
-        for c in 0..k {
+        for c in 0..ns {
             qp.q_lin[N + c] = RHO1;
         }
         // Limits and the trust region.
@@ -828,7 +983,7 @@ impl HandIk {
         }
         // A's values in its column layout.
         let mut at = 0;
-        for col in 0..N + k {
+        for col in 0..N + ns {
             if col < N {
                 qp.a_values[at] = 1.0;
                 qp.a_values[at + 1] = -1.0;
@@ -845,6 +1000,8 @@ impl HandIk {
         }
         for c in 0..k {
             qp.b[ROW_COLL + c] = self.active[c].bound;
+        }
+        for c in 0..ns {
             qp.b[ROW_COLL + k + c] = 0.0;
         }
         qp.solver.update_P(&qp.p_values).ok()?;
@@ -852,8 +1009,14 @@ impl HandIk {
         qp.solver.update_A(&qp.a_values).ok()?;
         qp.solver.update_b(&qp.b).ok()?;
         qp.solver.solve();
+        // An interior point that ran out of iterations (badly scaled data: a target half a metre
+        // away) still holds a useful step; it is clamped to the box and checked against the real
+        // clearance and cost like any other. Infeasibility or a numerical error is a failure.
         match qp.solver.solution.status {
-            SolverStatus::Solved | SolverStatus::AlmostSolved => {}
+            SolverStatus::Solved
+            | SolverStatus::AlmostSolved
+            | SolverStatus::MaxIterations
+            | SolverStatus::InsufficientProgress => {}
             _ => return None,
         }
         let x = &qp.solver.solution.x;
@@ -861,7 +1024,7 @@ impl HandIk {
             return None;
         }
         let step: [f64; N] = std::array::from_fn(|j| x[j]);
-        let used_slack = (0..k).any(|c| x[N + c] > 1e-3);
+        let used_slack = (0..ns).any(|c| x[N + c] > 1e-3);
         Some((step, used_slack, k))
     }
 }

@@ -144,8 +144,13 @@ fn check_invariants(ik: &mut HandIk, s: &HandSolution, what: &str) {
         "{what}: q outside the limits or not finite: {:?}",
         s.q
     );
+    // A solve that seeds a stuck finger again runs half as many again.
+    let budget = ik
+        .config()
+        .max_iterations
+        .saturating_add(ik.config().max_iterations.div_ceil(2));
     assert!(
-        s.iterations <= ik.config().max_iterations,
+        s.iterations <= budget,
         "{what}: {} iterations",
         s.iterations
     );
@@ -236,15 +241,16 @@ fn walk(ik: &mut HandIk, rng: &mut Rng, q: &Q) -> Q {
 
 /// Streams `steps` targets, each solve seeded with the previous answer, and checks every answer;
 /// `follow` walks from the previous answer instead of the previous true pose. Returns all the
-/// fingertip errors and the mean iterations.
-fn stream(side: HandSide, seed: u64, steps: usize, follow: bool) -> (Vec<f64>, f64) {
+/// fingertip errors and the QP iterations of every solve.
+fn stream(side: HandSide, seed: u64, steps: usize, follow: bool) -> (Vec<f64>, Vec<u32>) {
     let mut ik = solver(side, HandIkConfig::default());
     let min_distance = ik.config().min_distance;
     let mut rng = Rng(seed);
     let mut truth = ik.hand().rest;
     let mut previous = truth;
     let mut errors = Vec::with_capacity(4 * steps);
-    let (mut iterations, mut most, mut closest) = (0, 0, f64::INFINITY);
+    let mut iterations = Vec::with_capacity(steps);
+    let (mut most, mut closest) = (0, f64::INFINITY);
     for step in 0..steps {
         truth = walk(&mut ik, &mut rng, if follow { &previous } else { &truth });
         let targets = ik.tips(&truth);
@@ -258,12 +264,12 @@ fn stream(side: HandSide, seed: u64, steps: usize, follow: bool) -> (Vec<f64>, f
             s.min_distance_mm
         );
         errors.extend(s.errors_mm);
-        iterations += s.iterations;
+        iterations.push(s.iterations);
         most = most.max(s.iterations);
         closest = closest.min(s.min_distance_mm);
         previous = s.q;
     }
-    let mean_iterations = iterations as f64 / steps as f64;
+    let mean_iterations = iterations.iter().sum::<u32>() as f64 / steps as f64;
     let (median, p99, max) = (
         quantile(&mut errors, 0.5),
         quantile(&mut errors, 0.99),
@@ -274,7 +280,7 @@ fn stream(side: HandSide, seed: u64, steps: usize, follow: bool) -> (Vec<f64>, f
          p99 {p99:.2e} max {max:.3} mm; QP iterations mean {mean_iterations:.2} max {most}; \
          closest fingers {closest:.3} mm"
     );
-    (errors, mean_iterations)
+    (errors, iterations)
 }
 
 // Measured for both kinds of stream: median 1.3e-4 to 1.8e-4 mm, max 0.050 mm (the solver stops within
@@ -283,7 +289,8 @@ const STREAM_MEDIAN_MM: f64 = 0.01;
 const STREAM_MAX_MM: f64 = 0.1;
 const STREAM_MEAN_ITERATIONS: f64 = 2.5;
 
-fn check_stream(side: HandSide, (mut errors, mean_iterations): (Vec<f64>, f64)) {
+fn check_stream(side: HandSide, (mut errors, iterations): (Vec<f64>, Vec<u32>)) {
+    let mean_iterations = iterations.iter().sum::<u32>() as f64 / iterations.len() as f64;
     let median = quantile(&mut errors, 0.5);
     let max = quantile(&mut errors, 1.0);
     assert!(
@@ -310,9 +317,11 @@ fn smooth_stream_from_the_solution_is_tracked() {
 /// The true pose walks on its own. Each finger has one redundant joint (4 joints, 3 fingertip
 /// coordinates), so the solver's answer drifts away from the true pose along it, and sooner or
 /// later the solver's branch is stopped (joint limit, another finger, a near-singular pose) where
-/// the true one goes on. Measured over 60 such walks of 1000 steps: 29 lost a fingertip by more
-/// than 0.1 mm, the earliest after 58 steps, most after 230 (`solve_independent` reaches those
-/// frames). Hence short walks here: 2 x 200 steps per hand.
+/// the true one goes on; the solve then seeds that finger again (`RESEED_MM`). Measured over 60
+/// such walks of 1000 steps (seeds 0x5743_0100 + 0..30 per hand): 14 lose a fingertip by more
+/// than 0.1 mm at some frame, the earliest after 233 steps, 12 of them by under 0.5 mm, one by 1.2
+/// and one by 7.3 mm (before the re-seeding, 30 lost one, by up to 78 mm). Short walks here: 2 x 200 steps
+/// per hand; `streams_a_branch_cannot_follow_are_recovered` runs long ones.
 #[test]
 fn smooth_stream_of_an_independent_walk_is_tracked() {
     for (side, seeds) in SIDES
@@ -323,6 +332,37 @@ fn smooth_stream_of_an_independent_walk_is_tracked() {
             check_stream(side, stream(side, seed, 200, false));
         }
     }
+}
+
+/// Five 1000-step walks that, before the stream solve re-seeded a finger stuck on its branch (and
+/// before a step shaped by collision rows between fingers that were clear had to lower the cost
+/// like any other, which let the SQP cycle between two steps), lost a fingertip by 27 to 78 mm
+/// and ran frames of the full 20 QP iterations. Now every frame ends within 0.16 mm, and 99% of
+/// the solves need at most 3 QPs (measured; 6 at the 99.9th percentile over 60 such walks).
+#[test]
+fn streams_a_branch_cannot_follow_are_recovered() {
+    let walks = [
+        (HandSide::Left, 0x5743_0102u64),
+        (HandSide::Left, 0x5743_0106),
+        (HandSide::Left, 0x5743_010f),
+        (HandSide::Left, 0x5743_011b),
+        (HandSide::Right, 0x5743_0103),
+    ];
+    let mut all = Vec::new();
+    for (side, seed) in walks {
+        let (mut errors, iterations) = stream(side, seed, 1000, false);
+        let max = quantile(&mut errors, 1.0);
+        assert!(max < 0.2, "{side:?} walk {seed:#x}: max error {max} mm");
+        all.extend(iterations);
+    }
+    all.sort_unstable();
+    let p99 = all[all.len() * 99 / 100];
+    println!(
+        "QP iterations over {} solves: p99 {p99}, max {}",
+        all.len(),
+        all[all.len() - 1]
+    );
+    assert!(p99 <= 5, "p99 of the QP iterations is {p99}");
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -7,7 +7,8 @@
 //! fingertips by forward kinematics; `stream` — a smooth random walk of the joints (like live
 //! mocap at 60 Hz), each step solved from the previous solution. Arms: the same two kinds of
 //! flange poses from Panda joint values. The bimanual figure is one full solve of a stream frame:
-//! both hands and both arms, one after another on one core.
+//! both hands and both arms, one after another on one core, timed by the wall clock and by the
+//! thread's CPU time (which leaves out preemption by the machine's other work).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -174,6 +175,18 @@ fn arm_sets(arm: &ArmIk, n: usize, rng: &mut Rng) -> (Vec<Iso>, Vec<Iso>) {
     (independent, stream)
 }
 
+/// This thread's CPU time, ms: unlike the wall clock, it leaves out the time the thread was
+/// preempted, which on a shared machine is most of the noise.
+fn thread_cpu_ms() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as f64 * 1e3 + ts.tv_nsec as f64 * 1e-6
+}
+
 fn pin_to_one_core() -> bool {
     // SAFETY: plain libc calls on a zeroed cpu_set_t for this thread.
     unsafe {
@@ -319,11 +332,13 @@ pub fn run(opts: Options) -> Result<()> {
     }
     // The bimanual stream frame: two hands and two arms.
     let mut bi = Figures::default();
+    let mut bi_cpu = Figures::default();
     let mut hq = [hands[0].hand().rest, hands[1].hand().rest];
     let mut aq = [arms[0].rest(), arms[1].rest()];
     for k in 0..opts.poses {
-        let t0 = Instant::now();
         let mut errs = Vec::with_capacity(8);
+        let c0 = thread_cpu_ms();
+        let t0 = Instant::now();
         let mut ok = true;
         for i in 0..2 {
             let s = hands[i].solve(&sets[i].stream[k], &hq[i]);
@@ -335,13 +350,19 @@ pub fn run(opts: Options) -> Result<()> {
             ok &= arms[i].within_limits(&a.q);
         }
         bi.solve_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+        bi_cpu.solve_ms.push(thread_cpu_ms() - c0);
         bi.error_mm.extend(errs);
         bi.solves += 1;
         bi.violations += usize::from(!ok);
     }
-    let bi = bi.json();
+    bi_cpu.error_mm = bi.error_mm.clone();
+    bi_cpu.solves = bi.solves;
+    bi_cpu.violations = bi.violations;
+    let (bi, bi_cpu) = (bi.json(), bi_cpu.json());
     row("dexflow bimanual frame (2 hands+2 arms)", &bi);
+    row("  the same, thread CPU time", &bi_cpu);
     report["dexflow"]["bimanual_stream"] = bi.clone();
+    report["dexflow"]["bimanual_stream_cpu_time"] = bi_cpu;
 
     if opts.pybullet {
         let dir = std::env::temp_dir().join(format!("dexflow-bench-ik-{}", std::process::id()));
