@@ -178,6 +178,38 @@ impl Limits {
     }
 }
 
+impl Limits {
+    /// Checks a vector of joint values (`what` names it in the error): one per joint, finite,
+    /// and, for `positions`, within the position limits.
+    pub fn check(&self, what: &'static str, v: &[f64], positions: bool) -> Result<(), MotionError> {
+        if v.len() != self.dofs() {
+            return Err(MotionError::Length {
+                what,
+                got: v.len(),
+                dofs: self.dofs(),
+            });
+        }
+        for (j, &x) in v.iter().enumerate() {
+            let why = if !x.is_finite() {
+                Some("not finite")
+            } else if positions && (x < self.lower[j] || x > self.upper[j]) {
+                Some("outside the joint limits")
+            } else {
+                None
+            };
+            if let Some(why) = why {
+                return Err(MotionError::Value {
+                    what,
+                    joint: self.names[j].clone(),
+                    value: x,
+                    why,
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Where the motion is after a cycle.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Progress {
@@ -267,34 +299,6 @@ impl JointMotion {
         &self.state
     }
 
-    fn check(&self, what: &'static str, v: &[f64], positions: bool) -> Result<(), MotionError> {
-        if v.len() != self.limits.dofs() {
-            return Err(MotionError::Length {
-                what,
-                got: v.len(),
-                dofs: self.limits.dofs(),
-            });
-        }
-        for (j, &x) in v.iter().enumerate() {
-            let why = if !x.is_finite() {
-                Some("not finite")
-            } else if positions && (x < self.limits.lower[j] || x > self.limits.upper[j]) {
-                Some("outside the joint limits")
-            } else {
-                None
-            };
-            if let Some(why) = why {
-                return Err(MotionError::Value {
-                    what,
-                    joint: self.limits.names[j].clone(),
-                    value: x,
-                    why,
-                });
-            }
-        }
-        Ok(())
-    }
-
     /// Replaces the state (a measured one, after a restart or a hold); the next cycle starts
     /// from it. Refused unless finite, with positions within the limits.
     pub fn set_state(
@@ -303,9 +307,9 @@ impl JointMotion {
         velocity: &[f64],
         acceleration: &[f64],
     ) -> Result<(), MotionError> {
-        self.check("the position", position, true)?;
-        self.check("the velocity", velocity, false)?;
-        self.check("the acceleration", acceleration, false)?;
+        self.limits.check("the position", position, true)?;
+        self.limits.check("the velocity", velocity, false)?;
+        self.limits.check("the acceleration", acceleration, false)?;
         self.state.position.copy_from_slice(position);
         self.state.velocity.copy_from_slice(velocity);
         self.state.acceleration.copy_from_slice(acceleration);
@@ -316,7 +320,7 @@ impl JointMotion {
     /// One cycle towards `target` (to arrive at rest). A target that is not finite or outside
     /// the limits is refused and the state is left as it was: the caller holds instead.
     pub fn track(&mut self, target: &[f64]) -> Result<Progress, MotionError> {
-        self.check("the target", target, true)?;
+        self.limits.check("the target", target, true)?;
         self.input.control_interface = ControlInterface::Position;
         self.input.target_position.copy_from_slice(target);
         self.input.target_velocity.fill(0.0);

@@ -115,38 +115,10 @@ impl JointPlant {
             limits,
             config,
         };
-        plant.check(start)?;
+        plant.limits.check("the start", start, true)?;
         plant.q.copy_from_slice(start);
         plant.target.copy_from_slice(start);
         Ok(plant)
-    }
-
-    fn check(&self, target: &[f64]) -> Result<(), MotionError> {
-        if target.len() != self.limits.dofs() {
-            return Err(MotionError::Length {
-                what: "the command",
-                got: target.len(),
-                dofs: self.limits.dofs(),
-            });
-        }
-        for (j, &x) in target.iter().enumerate() {
-            let why = if !x.is_finite() {
-                Some("not finite")
-            } else if x < self.limits.lower[j] || x > self.limits.upper[j] {
-                Some("outside the joint limits")
-            } else {
-                None
-            };
-            if let Some(why) = why {
-                return Err(MotionError::Value {
-                    what: "the command",
-                    joint: self.limits.names[j].clone(),
-                    value: x,
-                    why,
-                });
-            }
-        }
-        Ok(())
     }
 
     /// The simulation time, s.
@@ -168,7 +140,7 @@ impl JointPlant {
     /// finite or outside the limits is refused (as the robot's own controller refuses it), and the
     /// joints go on with the command before.
     pub fn command(&mut self, target: &[f64]) -> Result<(), MotionError> {
-        self.check(target)?;
+        self.limits.check("the command", target, true)?;
         if self.len == PENDING {
             self.head = (self.head + 1) % PENDING;
             self.len -= 1;

@@ -43,6 +43,17 @@ struct Violations {
     jerk: usize,
 }
 
+impl Violations {
+    fn assert_none(&self) {
+        let v = self;
+        assert_eq!(
+            (v.position, v.velocity, v.acceleration, v.jerk),
+            (0, 0, 0, 0),
+            "{v:?}"
+        );
+    }
+}
+
 /// Runs cycles of `step` until it reports Arrived or `max` cycles, checking the limits at each.
 fn run(
     m: &mut JointMotion,
@@ -123,11 +134,7 @@ fn random_targets_are_reached_at_rest_within_every_limit() {
         }
     }
     println!("{arrivals} targets reached; {v:?}");
-    assert_eq!(
-        (v.position, v.velocity, v.acceleration, v.jerk),
-        (0, 0, 0, 0),
-        "{v:?}"
-    );
+    v.assert_none();
 }
 
 #[test]
@@ -145,11 +152,7 @@ fn a_target_changed_mid_motion_is_followed_within_the_limits() {
     let last = rng.target(&l);
     assert!(run(&mut m, 400, &mut v, |m| m.track(&last)).is_some());
     println!("{v:?}");
-    assert_eq!(
-        (v.position, v.velocity, v.acceleration, v.jerk),
-        (0, 0, 0, 0),
-        "{v:?}"
-    );
+    v.assert_none();
 }
 
 #[test]
@@ -194,11 +197,7 @@ fn the_stop_comes_to_rest_within_the_limits() {
         }
     }
     println!("{v:?}");
-    assert_eq!(
-        (v.position, v.velocity, v.acceleration, v.jerk),
-        (0, 0, 0, 0),
-        "{v:?}"
-    );
+    v.assert_none();
 }
 
 #[test]

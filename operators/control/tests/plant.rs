@@ -22,6 +22,16 @@ fn target(l: &Limits, f: f64) -> Vec<f64> {
         .collect()
 }
 
+/// The largest joint distance from `goal`, rad.
+fn worst_error(p: &JointPlant, goal: &[f64]) -> f64 {
+    p.state()
+        .0
+        .iter()
+        .zip(goal)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max)
+}
+
 #[test]
 fn a_command_acts_after_the_latency_and_is_tracked_within_the_limits() {
     let l = side();
@@ -54,12 +64,8 @@ fn a_command_acts_after_the_latency_and_is_tracked_within_the_limits() {
         }
         last_v.copy_from_slice(v);
     }
-    let (q, v) = p.state();
-    let worst = q
-        .iter()
-        .zip(&goal)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0, f64::max);
+    let worst = worst_error(&p, &goal);
+    let v = p.state().1;
     println!(
         "after 5 s: worst joint error {worst:.2e} rad; violations v {over_v} a {over_a} q {outside}, overshoot {overshoot}"
     );
@@ -132,13 +138,7 @@ fn refused_commands_leave_the_motion_and_overflow_drops_the_oldest() {
             .contains("outside the joint limits")
     );
     p.advance(3.0);
-    let worst = p
-        .state()
-        .0
-        .iter()
-        .zip(&goal)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0, f64::max);
+    let worst = worst_error(&p, &goal);
     assert!(worst < 1e-6, "the good command is followed: {worst}");
     // More commands in flight than the queue holds: the oldest go, the newest wins.
     for k in 0..PENDING + 5 {
@@ -147,13 +147,7 @@ fn refused_commands_leave_the_motion_and_overflow_drops_the_oldest() {
     assert_eq!(p.dropped(), 5);
     p.advance(p.time() + 5.0);
     let last = target(&l, 0.2 + 0.01 * (PENDING + 4) as f64);
-    let worst = p
-        .state()
-        .0
-        .iter()
-        .zip(&last)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0, f64::max);
+    let worst = worst_error(&p, &last);
     assert!(worst < 1e-6, "{worst}");
     // Bad settings name themselves.
     let e = JointPlant::new(

@@ -547,14 +547,11 @@ impl HandIk {
                 } else {
                     self.randomise_finger(f, &mut t, &mut rng);
                 }
-                if self.finger_gauss_newton(f, targets[f], &mut t, 40) * 1e3 > errs[f] * 0.5 {
+                let max_error_m = errs[f] * 0.5e-3;
+                let Some(clear) =
+                    self.finger_candidate(f, targets[f], &mut t, 40, max_error_m, horizon)
+                else {
                     continue;
-                }
-                let clear = if self.config.self_collision {
-                    self.hand.model.fk(&t, &mut self.poses);
-                    self.closest_pair_where(|a, b| a == f || b == f, horizon).0
-                } else {
-                    f64::INFINITY
                 };
                 if best.is_none_or(|(c, _)| clear > c) {
                     best = Some((clear, t));
@@ -635,14 +632,12 @@ impl HandIk {
                     for _ in 0..seeds.max(1) * 2 {
                         let mut q = seed;
                         self.randomise_finger(f, &mut q, &mut rng);
-                        if self.finger_gauss_newton(f, targets[f], &mut q, 60) > 1e-4 {
+                        let Some(c) =
+                            self.finger_candidate(f, targets[f], &mut q, 60, 1e-4, horizon)
+                        else {
                             continue;
-                        }
-                        self.hand.model.fk(&q, &mut self.poses);
-                        let c = self
-                            .closest_pair_where(|a, b| a == f || b == f, horizon)
-                            .0
-                            .min(others);
+                        };
+                        let c = c.min(others);
                         if c > best.0 {
                             best = (c, Some(q));
                             if c >= enough {
@@ -671,9 +666,34 @@ impl HandIk {
         sol
     }
 
-    /// Random joint values for finger `f`, within the current box (the limits, or narrower). The left hand draws the mirror
-    /// image of the right's (its reversed joints from the other end), so both hands try the same
-    /// seeds and find mirrored answers.
+    /// A candidate seed for finger `f`: Gauss-Newton from `q` (at most `iterations`); if it ends
+    /// within `max_error_m` of `target`, the clearance (mm) between finger f's capsules and the
+    /// other fingers' at the new `q` (infinite beyond `horizon_mm` or without self-collision).
+    fn finger_candidate(
+        &mut self,
+        f: usize,
+        target: DVec3,
+        q: &mut [f64; N],
+        iterations: u32,
+        max_error_m: f64,
+        horizon_mm: f32,
+    ) -> Option<f64> {
+        if self.finger_gauss_newton(f, target, q, iterations) > max_error_m {
+            return None;
+        }
+        if !self.config.self_collision {
+            return Some(f64::INFINITY);
+        }
+        self.hand.model.fk(q, &mut self.poses);
+        Some(
+            self.closest_pair_where(|a, b| a == f || b == f, horizon_mm)
+                .0,
+        )
+    }
+
+    /// Random joint values for finger `f`, within the current box (the limits, or narrower). The
+    /// left hand draws the mirror image of the right's (its reversed joints from the other end),
+    /// so both hands try the same seeds and find mirrored answers.
     fn randomise_finger(&self, f: usize, q: &mut [f64; N], rng: &mut u64) {
         for &j in &FINGER_JOINTS[f] {
             let (lo, hi) = (self.box_lo[j], self.box_hi[j]);
