@@ -2,6 +2,10 @@
 # Installs the Python packages the independent (non-Rust) checks need, from PyPI.
 # Idempotent: a package already installed at the pinned version is skipped.
 # Usage: bash tools/setup.sh        (as root or in a venv; prints one line saying what it did)
+#        bash tools/setup.sh --export   also the packages of tools/python/export_policy.py (torch,
+#                                       onnx, onnxruntime): not needed by the tests, and large (PyPI's
+#                                       Linux torch wheel brings its CUDA libraries: ~2.9 GB to download,
+#                                       ~5 GB installed, a few minutes)
 set -euo pipefail
 
 # "pip-name==version import-name", one a line. Extend here.
@@ -20,6 +24,29 @@ PACKAGES=(
     "rerun-sdk==0.41.0 rerun"
     "pybullet==3.2.7 pybullet"
 )
+
+# Installed only with --export: what tools/python/export_policy.py needs to write a policy model
+# directory (operators/policy/MODEL_FORMAT.md).
+#   torch        builds the networks and exports them to ONNX. Installed with its dependencies: the
+#                PyPI wheel links its CUDA libraries (libcudart, cuBLAS, cuDNN, ...), so `--no-deps`
+#                gives a torch that does not import, even for CPU work
+#   onnx         the exporter's output format; onnx.checker
+#   onnxruntime  runs the exported networks for the golden outputs and the latency figures
+EXPORT_PACKAGES=(
+    "torch==2.15.0 torch"
+    "onnx==1.23.2 onnx"
+    "onnxruntime==1.32.0 onnxruntime"
+)
+
+for arg in "$@"; do
+    case "$arg" in
+        --export) PACKAGES+=("${EXPORT_PACKAGES[@]}") ;;
+        *)
+            echo "setup.sh: error: unknown argument '$arg' (usage: bash tools/setup.sh [--export])" >&2
+            exit 2
+            ;;
+    esac
+done
 
 PYTHON="${PYTHON:-python3}"
 

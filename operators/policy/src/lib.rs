@@ -4,5 +4,6 @@
 //! Numbers from the paper and DexCap's code are in `shared/reference/DOMAIN.md`.
 
 pub mod ddim;
+pub mod model;
 pub mod normalize;
 pub mod requery;
