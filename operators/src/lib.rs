@@ -3,6 +3,7 @@
 
 pub mod diagnostics;
 pub mod retarget;
+pub mod robot;
 pub mod sources;
 pub mod transforms;
 pub mod validate;
@@ -57,6 +58,11 @@ builtin_operators!(
     sources::rokoko::RokokoReceiver,
     sources::sim_rig::SimRig,
     retarget::Retarget,
+    robot::policy::Policy,
+    robot::control::Controller,
+    robot::correction::Correction,
+    robot::sim::SimBimanual,
+    sources::pedal::PedalSource,
 );
 
 /// The catalog of built-in operators.

@@ -279,8 +279,19 @@ pub fn calibrate_finger_offsets(
     (best.1, means)
 }
 
-/// The rest pose of a LEAP hand (the left's is the mirrored one), without loading the model.
-fn leap_rest(side: HandSide) -> [f64; 16] {
+/// The rest pose of a LEAP hand (the left's is the mirrored one), without loading the model:
+/// [`LEAP_REST`](dexflow_kinematics::robots::LEAP_REST), with the joints of
+/// [`LEFT_REVERSED_JOINTS`](dexflow_kinematics::robots::LEFT_REVERSED_JOINTS) negated for the left
+/// hand (the same pose as `LeapHand::load(side).rest`).
+///
+/// ```
+/// use dexflow_kinematics::robots::{HandSide, LEAP_REST};
+/// use dexflow_operators::retarget::leap_rest;
+/// assert_eq!(leap_rest(HandSide::Right), LEAP_REST);
+/// assert_eq!(leap_rest(HandSide::Left)[0], -LEAP_REST[0]);
+/// assert_eq!(leap_rest(HandSide::Left)[1], LEAP_REST[1]);
+/// ```
+pub fn leap_rest(side: HandSide) -> [f64; 16] {
     let mut rest = dexflow_kinematics::robots::LEAP_REST;
     if side == HandSide::Left {
         for j in dexflow_kinematics::robots::LEFT_REVERSED_JOINTS {
@@ -621,12 +632,13 @@ impl Operator for Retarget {
                     status.arm_flags[i] = retarget_arm_flags::INVALID_TARGET;
                 }
             }
-            let flange = arm.fk(&s.arm_q);
+            // The end effector is the LEAP wrist (flange times mount), as on the robot side.
+            let wrist = arm.fk_wrist(&s.arm_q);
             let t = &mut command.arms[i];
             t.joints = s.arm_q;
             t.use_joints = 1;
-            t.ee_position = flange.t.to_array();
-            t.ee_orientation = [flange.r.x, flange.r.y, flange.r.z, flange.r.w];
+            t.ee_position = wrist.t.to_array();
+            t.ee_orientation = [wrist.r.x, wrist.r.y, wrist.r.z, wrist.r.w];
         }
         let ready = self
             .sides

@@ -4,7 +4,7 @@
 //! logic, so nothing downstream sees it.
 
 use dexflow_runtime::operator::{Ctx, PortDecl, RejectReason};
-use dexflow_schemas::{COLOR_RGB8, DEPTH_U16_MM, HandJoints, Pose, RgbdHeader};
+use dexflow_schemas::{COLOR_RGB8, DEPTH_U16_MM, HandJoints, Pose, RgbdHeader, RobotState};
 
 /// A quaternion whose norm differs from 1 by more than this is rejected; within it, it is
 /// renormalised.
@@ -103,6 +103,28 @@ pub fn hand(h: &HandJoints) -> Result<HandJoints, Fault> {
     Ok(out)
 }
 
+/// Checks a robot state (finite joints, velocities and poses; unit quaternions), returning it
+/// with its quaternions renormalised.
+pub fn robot_state(s: &RobotState) -> Result<RobotState, Fault> {
+    let mut out = *s;
+    for arm in &mut out.arms {
+        if arm
+            .joints
+            .iter()
+            .chain(&arm.joint_velocities)
+            .chain(&arm.ee_position)
+            .any(|v| !v.is_finite())
+        {
+            return Err(Fault::NonFinite);
+        }
+        arm.ee_orientation = unit_quaternion(arm.ee_orientation)?;
+    }
+    if out.hands.iter().flatten().any(|v| !v.is_finite()) {
+        return Err(Fault::NonFinite);
+    }
+    Ok(out)
+}
+
 /// Checks an RGB-D frame's header against its byte length and the stream's expected size
 /// (`None`: any size).
 pub fn rgbd(h: &RgbdHeader, len: usize, expected: Option<(u32, u32)>) -> Result<(), Fault> {
@@ -153,6 +175,17 @@ impl Stream {
     /// [`hand`] plus the stamp order; a rejection is counted in `ctx`.
     pub fn hand(&mut self, ctx: &Ctx<'_>, r: &Reasons, h: &HandJoints) -> Option<HandJoints> {
         let checked = hand(h).and_then(|q| self.in_order(h.header.capture_ns).map(|()| q));
+        checked.map_err(|f| ctx.reject(r.of(f))).ok()
+    }
+
+    /// [`robot_state`] plus the stamp order; a rejection is counted in `ctx`.
+    pub fn robot_state(
+        &mut self,
+        ctx: &Ctx<'_>,
+        r: &Reasons,
+        s: &RobotState,
+    ) -> Option<RobotState> {
+        let checked = robot_state(s).and_then(|q| self.in_order(s.header.capture_ns).map(|()| q));
         checked.map_err(|f| ctx.reject(r.of(f))).ok()
     }
 

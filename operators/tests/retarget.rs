@@ -315,13 +315,15 @@ impl Models {
         }
     }
 
-    fn flange(&self, q: &[f64; 7]) -> (DVec3, DQuat) {
-        let p = self.panda.model.fk_vec(q)[self.panda.flange];
+    /// The LEAP wrist (the flange times the retargeting's mount) at `q`, in the arm's base frame.
+    fn wrist(&self, q: &[f64; 7]) -> (DVec3, DQuat) {
+        let m = dexflow_operators::retarget::DEFAULT_MOUNT.iso();
+        let p = self.panda.model.fk_vec(q)[self.panda.flange].mul(&m);
         (p.t, p.r)
     }
 
     /// Every joint within its model's limits (no slack) and finite, the end-effector pose finite
-    /// and the flange's pose at the joints.
+    /// and the wrist's pose at the joints.
     fn check_command(&self, c: &RobotCommand, when: &str) {
         for i in 0..2 {
             assert!(
@@ -337,13 +339,13 @@ impl Models {
                 arm.joints
             );
             assert_eq!(arm.use_joints, 1, "{when}");
-            let (t, r) = self.flange(&arm.joints);
+            let (t, r) = self.wrist(&arm.joints);
             let ee = DVec3::from_array(arm.ee_position);
             let [x, y, z, w] = arm.ee_orientation;
             let q = DQuat::from_xyzw(x, y, z, w);
             assert!(
                 (ee - t).length() < 1e-9 && q.dot(r).abs() > 1.0 - 1e-9,
-                "{when}: arm {i}: end effector {:?} {:?} is not the flange at the joints ({t}, {r})",
+                "{when}: arm {i}: end effector {:?} {:?} is not the wrist at the joints ({t}, {r})",
                 arm.ee_position,
                 arm.ee_orientation
             );
@@ -1179,14 +1181,15 @@ fn unreachable_wrist_is_flagged_and_bounded() {
                 0,
                 "{when}"
             );
-            // The arm is about 1.2 m long stretched out: the flange stays more than 8.5 m short.
+            // The arm is about 1.2 m long stretched out (1.3 m to the wrist): the target stays
+            // more than 8.5 m out of reach.
             let e = s.arm_position_error_mm[1];
             assert!(e > 8500.0 && e < 10_500.0, "{when}: {e} mm");
             assert!(s.arm_orientation_error_deg[1].is_finite(), "{when}");
             let ee = DVec3::from_array(c.arms[1].ee_position);
             assert!(
-                ee.length() < 1.3,
-                "{when}: the flange at {ee} from the base"
+                ee.length() < 1.45,
+                "{when}: the wrist at {ee} from the base"
             );
         } else if k >= INVALID_AT {
             assert_eq!(s.arm_flags[1], retarget_arm_flags::INVALID_TARGET, "{when}");

@@ -1,9 +1,14 @@
 //! Helpers for tests that run graphs as real processes: find the binaries, run `dexflow` in an
 //! iceoryx2 domain of its own, wait with timeouts, and look at /dev/shm afterwards.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
+
+use dexflow_runtime::record::codec::{Decoder, Kind, Role, Sample};
+use dexflow_runtime::record::replay::McapStream;
+use mcap::records::Record;
 
 /// The workspace root.
 pub fn workspace() -> PathBuf {
@@ -269,4 +274,73 @@ pub fn text(o: &Output) -> String {
         String::from_utf8_lossy(&o.stdout),
         String::from_utf8_lossy(&o.stderr)
     )
+}
+
+/// Everything dexflow needs from a recording: decoded samples per stream, metadata, attachment
+/// names, and whether it read to the end (`error`: why not).
+#[derive(Debug, Default)]
+pub struct Recording {
+    /// Decoded samples per stream (`node/output`), in file order.
+    pub samples: BTreeMap<String, Vec<Sample>>,
+    /// Metadata records by name.
+    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+    /// Attachment names.
+    pub attachments: Vec<String>,
+    /// Why the reader stopped before the end, if it did.
+    pub error: Option<String>,
+}
+
+/// Reads a whole recording with dexflow's own decoder; panics if a message does not decode.
+pub fn read_recording(path: &Path) -> Recording {
+    let mut r = Recording::default();
+    let mut channels: BTreeMap<u16, (String, Kind, Role)> = BTreeMap::new();
+    let mut decoders: BTreeMap<String, Decoder> = BTreeMap::new();
+    let mut s = McapStream::open(path).unwrap();
+    let mut failure = None;
+    loop {
+        let more = s.next(&mut |rec| match rec {
+            Record::Channel(c) => {
+                let m = &c.metadata;
+                if let (Some(st), Some(k), Some(role)) = (
+                    m.get("dexflow.stream"),
+                    m.get("dexflow.type").and_then(|t| Kind::of_type_name(t)),
+                    m.get("dexflow.role").and_then(|x| Role::parse(x)),
+                ) {
+                    channels.insert(c.id, (st.clone(), k, role));
+                }
+            }
+            Record::Message { header, data } => {
+                if let Some((st, k, role)) = channels.get(&header.channel_id) {
+                    let d = decoders
+                        .entry(st.clone())
+                        .or_insert_with(|| Decoder::new(*k));
+                    match d.push(*role, &data) {
+                        Ok(Some(x)) => r.samples.entry(st.clone()).or_default().push(x),
+                        Ok(None) => {}
+                        Err(e) => failure = Some(format!("{st}: {e}")),
+                    }
+                }
+            }
+            Record::Metadata(m) => {
+                r.metadata.insert(m.name.clone(), m.metadata.clone());
+            }
+            Record::Attachment { header, .. } => r.attachments.push(header.name.clone()),
+            _ => {}
+        });
+        match more {
+            Ok(true) => {}
+            Ok(false) => break,
+            Err(e) => {
+                r.error = Some(e);
+                break;
+            }
+        }
+    }
+    assert_eq!(
+        failure,
+        None,
+        "{}: a message did not decode",
+        path.display()
+    );
+    r
 }

@@ -6,14 +6,12 @@
 //! `tools/setup.sh`, which `tools/test.sh` runs first; without them these tests fail and say so.
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 use std::time::Duration;
 
 use dexflow_rt_tests::*;
-use dexflow_runtime::record::codec::{Decoder, Kind, Role, Sample};
-use dexflow_runtime::record::replay::McapStream;
-use mcap::records::Record;
+use dexflow_runtime::record::codec::Sample;
 
 const LONG: Duration = Duration::from_secs(180);
 
@@ -56,70 +54,6 @@ fn out_dir(test: &str) -> PathBuf {
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
-}
-
-/// Everything dexflow needs from a recording: decoded samples per stream, metadata, attachment
-/// names, and whether it read to the end.
-#[derive(Default)]
-struct Read {
-    samples: BTreeMap<String, Vec<Sample>>,
-    metadata: BTreeMap<String, BTreeMap<String, String>>,
-    attachments: Vec<String>,
-    error: Option<String>,
-}
-
-fn read(path: &Path) -> Read {
-    let mut r = Read::default();
-    let mut channels: BTreeMap<u16, (String, Kind, Role)> = BTreeMap::new();
-    let mut decoders: BTreeMap<String, Decoder> = BTreeMap::new();
-    let mut s = McapStream::open(path).unwrap();
-    let mut failure = None;
-    loop {
-        let more = s.next(&mut |rec| match rec {
-            Record::Channel(c) => {
-                let m = &c.metadata;
-                if let (Some(st), Some(k), Some(role)) = (
-                    m.get("dexflow.stream"),
-                    m.get("dexflow.type").and_then(|t| Kind::of_type_name(t)),
-                    m.get("dexflow.role").and_then(|x| Role::parse(x)),
-                ) {
-                    channels.insert(c.id, (st.clone(), k, role));
-                }
-            }
-            Record::Message { header, data } => {
-                if let Some((st, k, role)) = channels.get(&header.channel_id) {
-                    let d = decoders
-                        .entry(st.clone())
-                        .or_insert_with(|| Decoder::new(*k));
-                    match d.push(*role, &data) {
-                        Ok(Some(x)) => r.samples.entry(st.clone()).or_default().push(x),
-                        Ok(None) => {}
-                        Err(e) => failure = Some(format!("{st}: {e}")),
-                    }
-                }
-            }
-            Record::Metadata(m) => {
-                r.metadata.insert(m.name.clone(), m.metadata.clone());
-            }
-            Record::Attachment { header, .. } => r.attachments.push(header.name.clone()),
-            _ => {}
-        });
-        match more {
-            Ok(true) => {}
-            Ok(false) => break,
-            Err(e) => {
-                r.error = Some(e);
-                break;
-            }
-        }
-    }
-    assert_eq!(
-        failure,
-        None,
-        "{}: a message did not decode",
-        path.display()
-    );
-    r
 }
 
 /// The `ps` row of a graph's recorder once it runs.
@@ -176,7 +110,7 @@ fn a_recording_holds_every_sample_and_opens_in_the_independent_tools() {
     assert!(out.status.success(), "{}", text(&out));
     let log = text(&out);
     assert!(log.contains("recorder: no sample was dropped"), "{log}");
-    let r = read(&file);
+    let r = read_recording(&file);
     assert_eq!(r.error, None);
     // Every stream of every node is there, with sequence numbers that have no gap.
     let expected: BTreeSet<&str> = [
@@ -332,7 +266,7 @@ fn split_case(name: &str, split: &str) {
     for (i, f) in files.iter().enumerate() {
         let out = python("tools/python/run_check_mcap.py", &[f.to_str().unwrap()]);
         assert!(out.status.success(), "{}: {}", f.display(), text(&out));
-        let r = read(f);
+        let r = read_recording(f);
         assert_eq!(r.error, None);
         let split = &r.metadata["dexflow.split"];
         assert_eq!(split["index"], i.to_string());
@@ -408,7 +342,7 @@ fn a_killed_recorder_loses_at_most_its_last_chunk_and_is_restarted() {
     assert!(out.status.success(), "{}", text(&out));
     // What was lost is the unfinished tail: at most one chunk (plus the records around it).
     let size = std::fs::metadata(&file).unwrap().len();
-    let r = read(&fixed);
+    let r = read_recording(&fixed);
     let kept: usize = r.samples.values().map(Vec::len).sum();
     assert!(kept > 0);
     // `unreadable:   53 B at the end: ...` or `unreadable:   1.2 KiB (1234 bytes) at the end`.
@@ -430,7 +364,7 @@ fn a_killed_recorder_loses_at_most_its_last_chunk_and_is_restarted() {
         contiguous(stream, &seqs(samples));
     }
     // The second file is complete and goes on where the first stopped (later samples).
-    let r2 = read(&second);
+    let r2 = read_recording(&second);
     assert_eq!(r2.error, None);
     let last = r.samples["rig/chest"].last().unwrap().header().seq;
     let first = r2.samples["rig/chest"][0].header().seq;
@@ -462,10 +396,10 @@ fn a_replay_drives_the_graph_with_the_recorded_samples() {
     let log = text(&out);
     assert!(out.status.success(), "{log}");
     assert!(log.contains("stands in for `rig`"), "{log}");
-    let (a, b) = (read(&original), read(&again));
+    let (a, b) = (read_recording(&original), read_recording(&again));
     // The replayed rig streams are the recorded samples, field for field, moved in time by one
     // shift; the publish stamp is the replay's own.
-    let rig = |r: &Read| {
+    let rig = |r: &Recording| {
         r.samples
             .iter()
             .filter(|(k, _)| k.starts_with("rig/"))
@@ -575,7 +509,7 @@ fn a_stalled_recorder_never_holds_up_the_graph_and_counts_what_it_missed() {
     }
     // The recorder saw the gap: every stream that published during the stall has lost samples,
     // and the count equals the gaps in the file's sequence numbers.
-    let r = read(&file);
+    let r = read_recording(&file);
     let counts = &r.metadata["dexflow.counts"];
     let chest = seqs(&r.samples["rig/chest"]);
     let gaps: u64 = chest.windows(2).map(|w| w[1] - w[0] - 1).sum();
@@ -602,7 +536,7 @@ fn a_stepped_replay_publishes_one_tick_per_line_and_a_fast_one_everything() {
     let g = capture_graph("rec-step", &format!("  path: {}", original.display()));
     let out = dexflow_cmd(&p, &["run", g.to_str().unwrap(), "--for", "2s"], LONG);
     assert!(out.status.success(), "{}", text(&out));
-    let recorded = read(&original);
+    let recorded = read_recording(&original);
     let mut child = Command::new(dexflow())
         .args([
             "replay",

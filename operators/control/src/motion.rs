@@ -240,6 +240,13 @@ pub struct JointMotion {
     state: JointState,
 }
 
+// SAFETY: the ruckig objects are C++ values owned through `UniquePtr`s by this struct alone (cxx
+// marks opaque C++ types `!Send` because it cannot know their thread affinity). Ruckig's
+// `Ruckig`, `InputParameter` and `OutputParameter` are plain data plus computation: no thread-local
+// state, no references to other objects (the direct, offline calculator holds no cloud client),
+// so moving them to another thread is sound. They are not `Sync`: `&mut self` methods only.
+unsafe impl Send for JointMotion {}
+
 impl std::fmt::Debug for JointMotion {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("JointMotion")
@@ -318,26 +325,46 @@ impl JointMotion {
     }
 
     /// One cycle towards `target` (to arrive at rest). A target that is not finite or outside
-    /// the limits is refused and the state is left as it was: the caller holds instead.
+    /// the limits is refused and the state is left as it was: the caller holds instead. A target
+    /// that cannot be reached from the current speed without passing a position limit makes this
+    /// cycle a braking one ([`stop`](Self::stop)).
     pub fn track(&mut self, target: &[f64]) -> Result<Progress, MotionError> {
         self.limits.check("the target", target, true)?;
         self.input.control_interface = ControlInterface::Position;
         self.input.target_position.copy_from_slice(target);
         self.input.target_velocity.fill(0.0);
         self.input.target_acceleration.fill(0.0);
-        self.cycle()
+        match self.cycle() {
+            // Too fast to reach the target without passing a limit: brake this cycle (within the
+            // limits), and try again from the slower state in the next.
+            Err(MotionError::Ruckig(e)) if e.contains("PositionalLimits") => self.stop(),
+            r => r,
+        }
     }
 
     /// One cycle of the stop: velocity and acceleration brought to zero as fast as the limits
     /// allow, wherever that leaves the joints (the safe hold's motion). ruckig's velocity
     /// interface does not look at the position limits, so a stop begun at speed right before a
-    /// limit could pass it; tracking never goes there at speed, because ruckig refuses
-    /// (`ErrorPositionalLimits`) a trajectory that would leave the limits.
+    /// limit (after ruckig refused, with `ErrorPositionalLimits`, a target it could not reach
+    /// without passing one) could pass it: a joint that would is held at its limit instead, its
+    /// velocity and acceleration zeroed, as a real joint's limit stops it.
     pub fn stop(&mut self) -> Result<Progress, MotionError> {
         self.input.control_interface = ControlInterface::Velocity;
         self.input.target_velocity.fill(0.0);
         self.input.target_acceleration.fill(0.0);
-        self.cycle()
+        let progress = self.cycle()?;
+        let mut clamped = false;
+        for j in 0..self.limits.dofs() {
+            let (lo, hi) = (self.limits.lower[j], self.limits.upper[j]);
+            let p = self.state.position[j];
+            if p < lo || p > hi {
+                self.state.position[j] = p.clamp(lo, hi);
+                self.state.velocity[j] = 0.0;
+                self.state.acceleration[j] = 0.0;
+                clamped = true;
+            }
+        }
+        Ok(if clamped { Progress::Moving } else { progress })
     }
 
     fn cycle(&mut self) -> Result<Progress, MotionError> {

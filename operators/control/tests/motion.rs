@@ -241,3 +241,33 @@ fn bad_input_is_refused_naming_the_joint_and_the_state_is_kept() {
     assert!(JointMotion::new(l.clone(), 0.05, &outside).is_err());
     assert!(JointMotion::new(l, 0.0, &start(&side())).is_err());
 }
+
+#[test]
+fn a_stop_begun_at_speed_before_a_limit_stays_within_it() {
+    let l = side();
+    // A LEAP joint moving at full speed towards its upper limit, 5 mrad away: no stop can brake in
+    // time (8.48 rad/s needs about 0.7 rad at 50 rad/s^2), so the joint is held at the limit.
+    let j = 7 + 3;
+    let mut q = start(&l);
+    q[j] = l.upper[j] - 0.005;
+    let mut v = vec![0.0; l.dofs()];
+    v[j] = l.velocity[j];
+    let mut m = JointMotion::new(l.clone(), 0.05, &start(&l)).unwrap();
+    m.set_state(&q, &v, &vec![0.0; l.dofs()]).unwrap();
+    for cycle in 0..40 {
+        m.stop().unwrap();
+        let s = m.state();
+        for k in 0..l.dofs() {
+            assert!(
+                s.position[k] >= l.lower[k] && s.position[k] <= l.upper[k],
+                "cycle {cycle}: joint {k} at {} outside [{}, {}]",
+                s.position[k],
+                l.lower[k],
+                l.upper[k]
+            );
+        }
+    }
+    let s = m.state();
+    assert_eq!(s.position[j], l.upper[j]);
+    assert!(s.velocity.iter().all(|x| x.abs() < 1e-9));
+}
