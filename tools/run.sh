@@ -4,8 +4,8 @@
 # Usage: tools/run.sh [GRAPH] [DURATION]. Needs only the Rust toolchain.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-graph="${1:-graphs/dexcap_capture.yaml}"
-duration="${2:-10s}"
+graph="${1:-graphs/dexcap_correction.yaml}"
+duration="${2:-12s}"
 cargo build --release --workspace --bins
 ./target/release/dexflow check "$graph"
 mkdir -p recordings

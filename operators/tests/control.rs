@@ -12,8 +12,14 @@
 //!
 //! No figure here is a wall-clock duration: time is the tick count.
 
+// Sides and joints index several parallel arrays at once.
+#![allow(clippy::needless_range_loop)]
+
+mod support;
+use support::launch;
+
 use std::cell::RefCell;
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::VecDeque;
 
 use dexflow_control::motion::Limits;
 use dexflow_kinematics::arm_ik::{ArmIk, ArmIkConfig};
@@ -22,9 +28,8 @@ use dexflow_operators::retarget::{DEFAULT_MOUNT, leap_rest};
 use dexflow_operators::robot::Goal;
 use dexflow_operators::robot::control::{Controller, HoldReason};
 use dexflow_runtime::host::Host;
-use dexflow_runtime::launch::{InputLaunch, NodeLaunch};
+use dexflow_runtime::launch::NodeLaunch;
 use dexflow_runtime::operator::*;
-use dexflow_runtime::port::EdgeParams;
 use dexflow_schemas::*;
 use iceoryx2::prelude::*;
 use serde_json::json;
@@ -95,49 +100,6 @@ impl Operator for Collect {
             ctx.for_each(&self.request, |c| s.requests.push(*c));
         });
         Ok(Step::Continue)
-    }
-}
-
-fn edge(service: String) -> EdgeParams {
-    EdgeParams {
-        service,
-        buffer: 16,
-        max_subscribers: 4,
-        max_publishers: 2,
-        max_slice_len: 0,
-    }
-}
-
-fn launch(
-    graph: &str,
-    node: &str,
-    inputs: &[(&str, String)],
-    outputs: &[(&str, String)],
-    config: serde_json::Value,
-) -> NodeLaunch {
-    NodeLaunch {
-        operator: "t".into(),
-        config,
-        inputs: inputs
-            .iter()
-            .map(|(p, s)| {
-                (
-                    p.to_string(),
-                    InputLaunch {
-                        edge: edge(s.clone()),
-                        queue: 16,
-                        deadline_ns: None,
-                        trigger: true,
-                        from: s.clone(),
-                    },
-                )
-            })
-            .collect::<BTreeMap<_, _>>(),
-        outputs: outputs
-            .iter()
-            .map(|(p, s)| (p.to_string(), edge(s.clone())))
-            .collect(),
-        ..NodeLaunch::new(graph, node)
     }
 }
 
@@ -375,10 +337,17 @@ fn a_reached_goal_queries_at_once_and_moves_to_the_next_step() {
     let (_, req) = r.tick(at(1));
     assert!(req.is_empty(), "one query in flight at a time");
 
-    // A chunk of three goals, 0.1 rad steps of the right arm's first joint, just made.
+    // The answer, taken at tick 2: it carries the request's stamp (tick 0), so its rows 0 and 1
+    // are past and its step 2 is due; then three goals, 0.1 rad steps of the right arm's first
+    // joint.
     let goals = [moved(0.1, 0.2), moved(0.2, 0.3), moved(0.3, 0.4)];
-    let rows: Vec<_> = goals.iter().map(|g| r.row(g)).collect();
-    queue_chunk(chunk(&rows, 3, at(2)));
+    let past = r.row(&ready());
+    let rows: Vec<_> = [past, past]
+        .into_iter()
+        .chain(goals.iter().map(|g| r.row(g)))
+        .collect();
+    queue_chunk(chunk(&rows, 5, at(0)));
+    let rows = &rows[2..];
     r.queue_state(&q, at(2));
     let mut prev: Option<RobotCommand> = None;
     let mut reached_at = None;
@@ -440,7 +409,8 @@ fn a_goal_never_reached_queries_at_exactly_tick_h() {
         assert_eq!(req.len(), 1);
         // A far goal, and a robot that does not move (frozen): never reached.
         let rows = [r.row(&moved(1.0, 0.5))];
-        queue_chunk(chunk(&rows, 1, at(1)));
+        // The answer to the request of tick 0 (its stamp), taken at tick 1.
+        queue_chunk(chunk(&rows, 1, at(0)));
         let mut queried = Vec::new();
         for k in 1..=(3 * h as u64 + 2) {
             r.queue_state(&q, at(k));
@@ -449,7 +419,7 @@ fn a_goal_never_reached_queries_at_exactly_tick_h() {
             if !req.is_empty() {
                 queried.push(k);
                 // Answer at once with the same far goal: a new chunk, a new count.
-                queue_chunk(chunk(&rows, 1, at(k + 1)));
+                queue_chunk(chunk(&rows, 1, at(k)));
             }
         }
         // The chunk is taken at tick 1, so the goal's tick h is tick h; then every h ticks.
@@ -465,7 +435,8 @@ fn a_goal_never_reached_queries_at_exactly_tick_h() {
     }
 }
 
-/// Runs the rig to a tracking state on a far goal; returns it with the joints.
+/// Runs the rig to a tracking state on a far goal (the plan's observations at tick 0); returns it
+/// with the robot's joints and the next tick.
 fn tracking(name: &str) -> (Rig, Joints, u64) {
     let mut r = rig(
         name,
@@ -475,15 +446,18 @@ fn tracking(name: &str) -> (Rig, Joints, u64) {
     r.queue_state(&q, at(0));
     r.tick(at(0));
     let rows = [r.row(&moved(0.8, 0.6))];
-    queue_chunk(chunk(&rows, 1, at(1)));
+    queue_chunk(chunk(&rows, 1, at(0)));
     let mut k = 1;
+    // The robot stands still (its state is the ready pose), so the goal is never reached and no
+    // query goes out before tick h = 10; the commands move along the trajectory.
     while k < 8 {
         r.queue_state(&q, at(k));
-        let (c, _) = r.tick(at(k));
+        let (c, req) = r.tick(at(k));
         assert_eq!(c.mode, command_mode::TRACK, "tick {k}");
-        q = Rig::follow(&c);
+        assert!(req.is_empty(), "tick {k}: a query");
         k += 1;
     }
+    q = ready();
     (r, q, k)
 }
 
@@ -597,7 +571,7 @@ fn bad_goals_hold_and_ask_for_a_new_plan() {
 #[test]
 fn an_old_plan_holds_and_a_late_chunk_starts_at_its_due_step() {
     let (mut r, mut q, mut k) = tracking("oldplan");
-    // 2 s after the chunk's observations (tick 1), the plan is stale.
+    // 2 s after the chunk's observations (tick 0), the plan is stale.
     let mut stale_at = None;
     while k < 60 {
         r.queue_state(&q, at(k));
@@ -609,10 +583,10 @@ fn an_old_plan_holds_and_a_late_chunk_starts_at_its_due_step() {
         }
         k += 1;
     }
-    // 2000 ms = 40 ticks after tick 1.
+    // The first tick more than 2000 ms (40 ticks) after tick 0.
     assert_eq!(
         stale_at,
-        Some(42),
+        Some(41),
         "the plan went stale at tick {stale_at:?}"
     );
     // A chunk whose observations are 3 ticks old starts at its step 3.

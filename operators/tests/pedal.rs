@@ -17,6 +17,9 @@
 //! Hosts are stepped on one thread at chosen tick times, so nothing here waits, and no figure is a
 //! wall-clock duration.
 
+mod support;
+use support::edge;
+
 use std::cell::RefCell;
 use std::collections::BTreeMap;
 use std::ffi::CString;
@@ -34,7 +37,6 @@ use dexflow_runtime::catalog::{Catalog, ConfigError, PathSegment};
 use dexflow_runtime::host::{Host, HostError};
 use dexflow_runtime::launch::{InputLaunch, NodeLaunch};
 use dexflow_runtime::operator::*;
-use dexflow_runtime::port::EdgeParams;
 use dexflow_schemas::{CorrectionEvent, correction_kind, correction_target};
 use iceoryx2::prelude::*;
 use serde_json::json;
@@ -68,16 +70,6 @@ impl Operator for Collect {
             ctx.for_each(&self.pedal, |m| s.push(*m));
         });
         Ok(Step::Continue)
-    }
-}
-
-fn edge(service: String) -> EdgeParams {
-    EdgeParams {
-        service,
-        buffer: 16,
-        max_subscribers: 4,
-        max_publishers: 2,
-        max_slice_len: 0,
     }
 }
 

@@ -16,8 +16,11 @@
 // Sides and fingers index several parallel arrays ([side][finger]) at once.
 #![allow(clippy::needless_range_loop)]
 
+mod support;
+use support::launch;
+
 use std::cell::RefCell;
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::VecDeque;
 
 use dexflow_kinematics::hand_ik::{HandIk, HandIkConfig};
 use dexflow_kinematics::robots::{
@@ -30,9 +33,8 @@ use dexflow_operators::sources::sim_rig::hand_model::{self, HandAngles, HandJoin
 use dexflow_operators::sources::sim_rig::{Rigid, Scene, SceneState, SimRigConfig, xyzw};
 use dexflow_runtime::catalog::{Catalog, ConfigError, PathSegment};
 use dexflow_runtime::host::Host;
-use dexflow_runtime::launch::{InputLaunch, NodeLaunch};
+use dexflow_runtime::launch::NodeLaunch;
 use dexflow_runtime::operator::*;
-use dexflow_runtime::port::EdgeParams;
 use dexflow_schemas::*;
 use glam::{DQuat, DVec3};
 use iceoryx2::prelude::*;
@@ -109,49 +111,6 @@ impl Operator for Collect {
             ctx.for_each(&self.status, |c| s.status.push(*c));
         });
         Ok(Step::Continue)
-    }
-}
-
-fn edge(service: String) -> EdgeParams {
-    EdgeParams {
-        service,
-        buffer: 16,
-        max_subscribers: 4,
-        max_publishers: 2,
-        max_slice_len: 0,
-    }
-}
-
-fn launch(
-    graph: &str,
-    node: &str,
-    inputs: &[(&str, String)],
-    outputs: &[(&str, String)],
-    config: serde_json::Value,
-) -> NodeLaunch {
-    NodeLaunch {
-        operator: "t".into(),
-        config,
-        inputs: inputs
-            .iter()
-            .map(|(p, s)| {
-                (
-                    p.to_string(),
-                    InputLaunch {
-                        edge: edge(s.clone()),
-                        queue: 16,
-                        deadline_ns: None,
-                        trigger: true,
-                        from: s.clone(),
-                    },
-                )
-            })
-            .collect::<BTreeMap<_, _>>(),
-        outputs: outputs
-            .iter()
-            .map(|(p, s)| (p.to_string(), edge(s.clone())))
-            .collect(),
-        ..NodeLaunch::new(graph, node)
     }
 }
 

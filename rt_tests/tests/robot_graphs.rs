@@ -14,6 +14,9 @@
 //!   the human's retargeted hands exactly; residual chunks answer policy chunks, and every
 //!   corrected chunk is marked.
 
+// Sides and joints index several parallel arrays at once.
+#![allow(clippy::needless_range_loop)]
+
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Duration;

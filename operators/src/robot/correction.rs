@@ -127,8 +127,10 @@ impl std::fmt::Debug for Correction {
     }
 }
 
-/// A rotation scaled on its angle (`alpha` = 1: the rotation itself).
+/// A rotation scaled on its angle (`alpha` = 1: the rotation itself), the short way round: `q`
+/// and `-q` are the same rotation, and the angle is taken from the one with w >= 0.
 fn scale_rotation(q: DQuat, alpha: f64) -> DQuat {
+    let q = if q.w < 0.0 { -q } else { q };
     let (axis, angle) = q.to_axis_angle();
     if angle.abs() < 1e-12 || !axis.is_finite() {
         return DQuat::IDENTITY;

@@ -209,6 +209,14 @@ impl Policy {
             self.wanted = None;
             return;
         }
+        // The stored observations must be recent for the request (clouds may have stopped).
+        let newest_ns = self.ring[(self.appended - 1) % self.ring.len()].stamp_ns;
+        let max_obs_age = (self.config.max_obs_age_ms * 1e6) as u64;
+        if req.header.capture_ns.saturating_sub(newest_ns) > max_obs_age {
+            ctx.reject(self.no_cloud);
+            self.wanted = None;
+            return;
+        }
         let Ok(mut slot) = self.shared.slot.try_lock() else {
             return;
         };

@@ -1,6 +1,7 @@
 //! `dexflow`: check, run and inspect dataflow graphs.
 
 mod bench_ik;
+mod bench_policy;
 mod bench_record;
 mod inspect;
 mod mcap_tools;
@@ -202,6 +203,29 @@ enum BenchCmd {
         #[arg(long)]
         no_pybullet: bool,
         /// The Python interpreter that has pybullet (tools/setup.sh installs it).
+        #[arg(long, default_value = "python3")]
+        python: String,
+        /// Also write the figures as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// The diffusion policy's query latency per model (tract-onnx, beside onnxruntime on the same
+    /// files when installed), and the 20 Hz control loop's jitter and step time alone and with
+    /// inference running beside it, in one run.
+    Policy {
+        /// Model directories (default: the shipped small model and target/models/paper).
+        #[arg(long = "model")]
+        models: Vec<PathBuf>,
+        /// Queries per model (at least 10 for a model directory named `small`).
+        #[arg(long, default_value_t = 10)]
+        queries: usize,
+        /// Length of each control-loop run.
+        #[arg(long = "for", value_parser = parse_duration, default_value = "10s")]
+        duration: Duration,
+        /// Skip the onnxruntime comparison.
+        #[arg(long)]
+        no_onnxruntime: bool,
+        /// The Python interpreter that has onnxruntime (`tools/setup.sh --export` installs it).
         #[arg(long, default_value = "python3")]
         python: String,
         /// Also write the figures as JSON here.
@@ -542,6 +566,35 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 poses,
                 seed,
                 pybullet: !no_pybullet,
+                python,
+                json,
+            })?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Bench {
+            what:
+                BenchCmd::Policy {
+                    models,
+                    queries,
+                    duration,
+                    no_onnxruntime,
+                    python,
+                    json,
+                },
+        } => {
+            let models = if models.is_empty() {
+                vec![
+                    PathBuf::from("operators/policy/models/small"),
+                    PathBuf::from("target/models/paper"),
+                ]
+            } else {
+                models
+            };
+            bench_policy::run(bench_policy::Options {
+                models,
+                queries,
+                duration,
+                onnxruntime: !no_onnxruntime,
                 python,
                 json,
             })?;
