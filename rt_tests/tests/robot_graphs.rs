@@ -63,6 +63,10 @@ fn run(test: &str, graph: &str, secs: u32) -> (Recording, String) {
         r.error, None,
         "{graph}: the recording did not read to its end"
     );
+    // The recording is in memory now; the file (60 MB of RGB-D) goes.
+    if let Some(dir) = file.parent() {
+        let _ = std::fs::remove_dir_all(dir);
+    }
     (r, text)
 }
 

@@ -334,7 +334,11 @@ impl JointMotion {
         self.input.target_position.copy_from_slice(target);
         self.input.target_velocity.fill(0.0);
         self.input.target_acceleration.fill(0.0);
-        match self.cycle() {
+        let r = self.cycle().map(|p| {
+            self.clamp_to_limits();
+            p
+        });
+        match r {
             // Too fast to reach the target without passing a limit: brake this cycle (within the
             // limits), and try again from the slower state in the next.
             Err(MotionError::Ruckig(e)) if e.contains("PositionalLimits") => self.stop(),
@@ -353,18 +357,32 @@ impl JointMotion {
         self.input.target_velocity.fill(0.0);
         self.input.target_acceleration.fill(0.0);
         let progress = self.cycle()?;
-        let mut clamped = false;
+        Ok(if self.clamp_to_limits() {
+            Progress::Moving
+        } else {
+            progress
+        })
+    }
+
+    /// Puts every joint back within its position limits: one that rounding left a hair past its
+    /// limit (ruckig's trajectories touch a limit within 1e-15 or so) is set on it; one that a
+    /// stop at speed carried past is stopped on it, velocity and acceleration zeroed. Whether a
+    /// joint was stopped.
+    fn clamp_to_limits(&mut self) -> bool {
+        let mut stopped = false;
         for j in 0..self.limits.dofs() {
             let (lo, hi) = (self.limits.lower[j], self.limits.upper[j]);
             let p = self.state.position[j];
             if p < lo || p > hi {
                 self.state.position[j] = p.clamp(lo, hi);
-                self.state.velocity[j] = 0.0;
-                self.state.acceleration[j] = 0.0;
-                clamped = true;
+                if (p - p.clamp(lo, hi)).abs() > 1e-9 {
+                    self.state.velocity[j] = 0.0;
+                    self.state.acceleration[j] = 0.0;
+                    stopped = true;
+                }
             }
         }
-        Ok(if clamped { Progress::Moving } else { progress })
+        stopped
     }
 
     fn cycle(&mut self) -> Result<Progress, MotionError> {
