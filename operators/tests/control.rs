@@ -324,7 +324,11 @@ fn moved(a: f64, b: f64) -> Joints {
 
 #[test]
 fn a_reached_goal_queries_at_once_and_moves_to_the_next_step() {
-    let mut r = rig("reach", json!({ "requery": { "h": 10 } }));
+    // No re-request of an unanswered query within the test's 60 ticks.
+    let mut r = rig(
+        "reach",
+        json!({ "requery": { "h": 10 }, "request_timeout_ms": 10000 }),
+    );
     let mut q = ready();
     // Tick 0: state, no plan: hold, ask for a plan.
     r.queue_state(&q, at(0));
@@ -625,4 +629,36 @@ fn no_state_holds_and_config_errors_name_their_field() {
         let text = format!("{e:?}");
         assert!(text.contains(field), "{config}: {text}");
     }
+}
+
+#[test]
+fn a_chunk_sent_again_keeps_its_step_and_its_tick_count() {
+    // `control.correction` sends the policy's chunk again with every human sample (the same
+    // stamps, re-corrected rows): the goal must stay the current step until it is reached, and
+    // the h-tick count must go on, not restart.
+    let mut r = rig("resend", json!({ "requery": { "h": 10 } }));
+    let q = ready();
+    r.queue_state(&q, at(0));
+    r.tick(at(0));
+    let rows: Vec<_> = [moved(1.0, 0.5), moved(1.1, 0.5), moved(1.2, 0.5)]
+        .iter()
+        .map(|g| r.row(g))
+        .collect();
+    // Taken at tick 1, one tick after its observations: its step 1 is due then.
+    let due = Goal::from_action(&rows[1]).unwrap();
+    let mut queried = Vec::new();
+    for k in 1..=12 {
+        // The same chunk (observations at tick 0) every tick; a frozen robot never reaches it.
+        queue_chunk(chunk(&rows, 3, at(0)));
+        r.queue_state(&q, at(k));
+        let (c, req) = r.tick(at(k));
+        assert_eq!(c.mode, command_mode::TRACK, "tick {k}");
+        // Still that step, although k ticks have passed since its observations.
+        assert_eq!(c.arms[1].ee_position, due.position[1], "tick {k}");
+        if !req.is_empty() {
+            queried.push(k);
+        }
+    }
+    // Taken at tick 1 (its own count 1), so h = 10 ticks end at tick 10.
+    assert_eq!(queried, [10], "queries at ticks {queried:?}");
 }

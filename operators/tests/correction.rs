@@ -1054,6 +1054,7 @@ fn config_errors_name_their_field() {
             alpha,
             beta,
             max_human_age_ms: 200.0,
+            max_handback_age_ms: 300.0,
         };
         let e = <Correction as Operator>::new(config, &mut PortDecl::new()).unwrap_err();
         assert!(e.to_string().contains(field), "{e}");

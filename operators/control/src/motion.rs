@@ -77,6 +77,12 @@ pub enum MotionError {
     /// ruckig refused the input or failed.
     #[error("motion: ruckig returned {0}")]
     Ruckig(String),
+    /// ruckig found no trajectory to the target that stays within the position limits from the
+    /// current speed.
+    #[error(
+        "motion: the target cannot be reached from this speed without passing a position limit"
+    )]
+    PositionalLimits,
 }
 
 impl Limits {
@@ -242,9 +248,13 @@ pub struct JointMotion {
 
 // SAFETY: the ruckig objects are C++ values owned through `UniquePtr`s by this struct alone (cxx
 // marks opaque C++ types `!Send` because it cannot know their thread affinity). Ruckig's
-// `Ruckig`, `InputParameter` and `OutputParameter` are plain data plus computation: no thread-local
-// state, no references to other objects (the direct, offline calculator holds no cloud client),
-// so moving them to another thread is sound. They are not `Sync`: `&mut self` methods only.
+// `Ruckig`, `InputParameter` and `OutputParameter` are heap objects of plain data plus
+// computation, with no thread-local state and no references to other objects. The crate builds
+// ruckig with its cloud client, so each `Ruckig` owns an `httplib::Client` object, but it is only
+// used (a blocking HTTP request) for intermediate waypoints, which this struct never sets
+// (`intermediate_positions` stays empty); an unused client object moves between threads like any
+// other heap object. So moving them to another thread is sound. They are not `Sync`: `&mut self`
+// methods only.
 unsafe impl Send for JointMotion {}
 
 impl std::fmt::Debug for JointMotion {
@@ -341,7 +351,7 @@ impl JointMotion {
         match r {
             // Too fast to reach the target without passing a limit: brake this cycle (within the
             // limits), and try again from the slower state in the next.
-            Err(MotionError::Ruckig(e)) if e.contains("PositionalLimits") => self.stop(),
+            Err(MotionError::PositionalLimits) => self.stop(),
             r => r,
         }
     }
@@ -399,6 +409,9 @@ impl JointMotion {
         let progress = match result {
             RuckigResult::Working => Progress::Moving,
             RuckigResult::Finished => Progress::Arrived,
+            // Too fast to reach the target without passing a limit: told apart without formatting
+            // (a braking cycle near a limit may meet it every cycle).
+            RuckigResult::ErrorPositionalLimits => return Err(MotionError::PositionalLimits),
             other => return Err(MotionError::Ruckig(format!("{other:?}"))),
         };
         self.state

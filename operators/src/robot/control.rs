@@ -12,9 +12,10 @@
 //! action, and the next step of the current chunk becomes the goal; not reached within `h` ticks
 //! (h = 10): the policy is queried anew. A query is a `request` carrying the state it was decided
 //! on; while it is in flight the controller keeps executing the current chunk and sends no other
-//! (until the chunk that carries the request's stamp back arrives, or `request_timeout_ms`). A new chunk starts
-//! at the step that matches the time elapsed since its observations, so inference latency does
-//! not replay steps that are already past.
+//! (until the chunk that carries the request's stamp back arrives, or `request_timeout_ms`). A
+//! new chunk starts at the step that matches the time elapsed since its observations, so
+//! inference latency does not replay steps that are already past; the same chunk sent again
+//! (re-corrected by `control.correction`) keeps its step and its tick count.
 //!
 //! # Safe hold
 //! The controller holds (a ruckig stop within the limits, then standing still; the command's mode
@@ -28,7 +29,11 @@
 //!   closer than `table.clearance_m` to the table's box (parry3d).
 //!
 //! Each reason is counted per held tick as a reject reason (`hold_*`, shown by `dexflow top`), and
-//! every change of reason is logged. Nothing allocates in the step.
+//! every change of reason is logged.
+//!
+//! The step allocates nothing of its own; ruckig 0.19's Rust wrapper copies its vectors on every
+//! update (a few small allocations per side and tick), and the first tick creates the trajectory
+//! generators.
 
 use dexflow_control::motion::{JointMotion, Limits};
 use dexflow_kinematics::Iso;
@@ -104,7 +109,8 @@ pub struct ControllerConfig {
     /// A chunk whose observations are older than this holds the robot, ms.
     #[serde(default = "default_max_plan_age_ms")]
     pub max_plan_age_ms: f64,
-    /// A request unanswered for this long may be sent again, ms.
+    /// A request unanswered for this long may be sent again, ms (below `max_plan_age_ms`, so a
+    /// lost answer is asked for again before the plan runs out).
     #[serde(default = "default_request_timeout_ms")]
     pub request_timeout_ms: f64,
     /// The table.
@@ -119,7 +125,7 @@ fn default_max_plan_age_ms() -> f64 {
     2000.0
 }
 fn default_request_timeout_ms() -> f64 {
-    3000.0
+    1500.0
 }
 
 /// Why the controller holds.
@@ -179,6 +185,8 @@ pub struct Controller {
     state_check: validate::Stream,
     requery: Requery,
     motion: Option<[JointMotion; 2]>,
+    /// Each side's limits, arm then hand (read from the robot models in `start`).
+    side_limits: Option<[Limits; 2]>,
     arm_ik: Option<[ArmIk; 2]>,
     hand_limits: [Limits; 2],
     plan: Option<Plan>,
@@ -203,6 +211,25 @@ impl std::fmt::Debug for Controller {
             .field("queries", &self.queries)
             .finish_non_exhaustive()
     }
+}
+
+/// A trajectory further than this from the measured joints (rad, any joint) restarts from them
+/// after a hold.
+pub const RESYNC_RAD: f64 = 0.05;
+
+/// A side's measured joints (arm then hand) clamped into `limits`, and their velocities (the
+/// arm's measured ones within the velocity limits; the hands report none: zero).
+fn measured(s: &RobotState, side: usize, limits: &Limits) -> ([f64; SIDE_DOF], [f64; SIDE_DOF]) {
+    let mut q = [0.0; SIDE_DOF];
+    q[..ARM_JOINTS].copy_from_slice(&s.arms[side].joints);
+    q[ARM_JOINTS..].copy_from_slice(&s.hands[side]);
+    let mut v = [0.0; SIDE_DOF];
+    v[..ARM_JOINTS].copy_from_slice(&s.arms[side].joint_velocities);
+    for j in 0..SIDE_DOF {
+        q[j] = q[j].clamp(limits.lower[j], limits.upper[j]);
+        v[j] = v[j].clamp(-limits.velocity[j], limits.velocity[j]);
+    }
+    (q, v)
 }
 
 fn side_limits(side: HandSide) -> Limits {
@@ -344,14 +371,10 @@ impl Controller {
         let index = ((elapsed + period_ns / 2) / period_ns.max(1)) as usize;
         let index = index.min(execute - 1);
         match self.plan.as_mut() {
-            // The same plan again, re-corrected (by `control.correction`): the goal's count and
-            // the query in flight go on; only the goal is recomputed.
+            // The same plan again, re-corrected (by `control.correction`): the goal's step, its
+            // tick count and the query in flight go on; only the goal is recomputed.
             Some(plan) if plan.chunk.header.capture_ns == c.header.capture_ns => {
                 *plan.chunk = *c;
-                if plan.index != index.max(plan.index) {
-                    self.requery.new_goal();
-                }
-                plan.index = index.max(plan.index);
                 plan.targets = None;
                 plan.goal = None;
                 plan.fault = None;
@@ -453,6 +476,7 @@ impl Operator for Controller {
             hold_counters,
             state_check: validate::Stream::default(),
             motion: None,
+            side_limits: None,
             arm_ik: None,
             hand_limits: [Limits::leap(HandSide::Left), Limits::leap(HandSide::Right)],
             plan: None,
@@ -475,6 +499,7 @@ impl Operator for Controller {
         };
         let arm = || ArmIk::new(Panda::load(), config).map_err(|e| InitError::Other(e.to_string()));
         self.arm_ik = Some([arm()?, arm()?]);
+        self.side_limits = Some([side_limits(HandSide::Left), side_limits(HandSide::Right)]);
         Ok(())
     }
 
@@ -499,28 +524,19 @@ impl Operator for Controller {
         let max_state_age = (self.config.max_state_age_ms * 1e6) as u64;
         let state_ok = state.filter(|s| now.saturating_sub(s.header.capture_ns) <= max_state_age);
 
-        // Start the trajectories at the first state.
+        // Start the trajectories at the first state (clamped into the limits: a joint resting a
+        // hair past one must not keep the controller from starting).
         if self.motion.is_none()
-            && let Some(s) = state_ok
+            && let (Some(s), Some(limits)) = (state_ok, self.side_limits.as_ref())
         {
             let dt = period_ns as f64 * 1e-9;
             let start = |side: usize| {
-                let mut q = [0.0; SIDE_DOF];
-                q[..ARM_JOINTS].copy_from_slice(&s.arms[side].joints);
-                q[ARM_JOINTS..].copy_from_slice(&s.hands[side]);
-                JointMotion::new(
-                    side_limits(if side == 0 {
-                        HandSide::Left
-                    } else {
-                        HandSide::Right
-                    }),
-                    dt,
-                    &q,
-                )
+                let (q, _) = measured(&s, side, &limits[side]);
+                JointMotion::new(limits[side].clone(), dt, &q)
             };
             match (start(0), start(1)) {
                 (Ok(l), Ok(r)) => self.motion = Some([l, r]),
-                // A state outside the limits: hold until a valid one comes.
+                // Not finite (the state check should have caught it): hold until a valid one.
                 _ => ctx.reject(self.reasons.invalid_field),
             }
         }
@@ -549,21 +565,25 @@ impl Operator for Controller {
             hold = self.plan.as_ref().and_then(|p| p.fault);
         }
 
-        // Resuming after a hold: the trajectory restarts from the measured state.
+        // Resuming after a hold: the trajectory goes on from its own state when the robot is
+        // where the trajectory says (the stop was followed), so the commands stay continuous in
+        // velocity and acceleration; otherwise it restarts from the measured state, with the arms'
+        // measured velocities.
         if hold.is_none()
             && self.holding.is_some()
             && let (Some(s), Some(motion)) = (state_ok, self.motion.as_mut())
         {
             for (side, m) in motion.iter_mut().enumerate() {
-                let mut q = [0.0; SIDE_DOF];
-                q[..ARM_JOINTS].copy_from_slice(&s.arms[side].joints);
-                q[ARM_JOINTS..].copy_from_slice(&s.hands[side]);
-                let lim = m.limits();
-                for (j, v) in q.iter_mut().enumerate() {
-                    *v = v.clamp(lim.lower[j], lim.upper[j]);
+                let (q, v) = measured(&s, side, m.limits());
+                let off = q
+                    .iter()
+                    .zip(&m.state().position)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0, f64::max);
+                if off <= RESYNC_RAD {
+                    continue;
                 }
-                let zero = [0.0; SIDE_DOF];
-                if m.set_state(&q, &zero, &zero).is_err() {
+                if m.set_state(&q, &v, &[0.0; SIDE_DOF]).is_err() {
                     hold = Some(HoldReason::InvalidTarget);
                     self.detail = "the measured state is outside the limits";
                 }
@@ -632,7 +652,8 @@ impl Operator for Controller {
         self.holding = hold;
         ctx.send(&self.command_out, &command)?;
 
-        // The requery rule, on the measured state after the tick's command.
+        // The requery rule, on the latest measured state (the robot's answer to the commands so
+        // far), after this tick's command.
         let timeout = (self.config.request_timeout_ms * 1e6) as u64;
         if self
             .in_flight

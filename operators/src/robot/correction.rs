@@ -24,7 +24,9 @@
 //! poses at the switch moved by the human's wrist change since the switch, the hands the
 //! retargeted joints (the fingertips through the retargeting IK). The policy's chunks are not
 //! forwarded meanwhile; the newest is kept and forwarded when the next press hands back to the
-//! policy (residual mode again, the deltas then measured from that moment).
+//! policy if it is younger than `max_handback_age_ms` (residual mode again, the deltas then
+//! measured from that moment). A START needs a recent robot state and human sample; without them
+//! it is refused and counted.
 //!
 //! # Marks
 //! Every corrected output is marked on `events` (`CorrectionEvent`, kind MARK, note `residual` or
@@ -59,6 +61,14 @@ pub struct CorrectionConfig {
     /// A human sample older than this is not used (the policy's chunk passes uncorrected), ms.
     #[serde(default = "default_max_human_age_ms")]
     pub max_human_age_ms: f64,
+    /// When the human hands back, the policy's newest chunk is forwarded only if younger than
+    /// this, ms.
+    #[serde(default = "default_max_handback_age_ms")]
+    pub max_handback_age_ms: f64,
+}
+
+fn default_max_handback_age_ms() -> f64 {
+    300.0
 }
 
 fn default_alpha() -> f64 {
@@ -196,6 +206,12 @@ impl Operator for Correction {
                 return Err(InitError::config(field, "must be within [0, 1]"));
             }
         }
+        if !(config.max_handback_age_ms.is_finite() && config.max_handback_age_ms >= 0.0) {
+            return Err(InitError::config(
+                "max_handback_age_ms",
+                "must be a number of ms, 0 or more",
+            ));
+        }
         if !(config.max_human_age_ms.is_finite() && config.max_human_age_ms > 0.0) {
             return Err(InitError::config(
                 "max_human_age_ms",
@@ -269,6 +285,7 @@ impl Operator for Correction {
             }
             let robot = ctx
                 .input(&self.state_in)
+                .filter(|s| now_ns.saturating_sub(s.header.capture_ns) <= max_age)
                 .and_then(|s| validate::robot_state(s).ok());
             if on {
                 // Teleoperation needs the human and the robot now.
@@ -294,7 +311,13 @@ impl Operator for Correction {
                 self.teleop = false;
                 self.robot_at_switch = None;
                 self.reference = now;
-                self.resend = self.have_chunk;
+                // The policy's newest chunk goes to the controller only if it is still young:
+                // an old one was planned for where the robot was before the human moved it (the
+                // controller asks again instead).
+                let age = now_ns.saturating_sub(self.chunk.header.capture_ns);
+                self.resend =
+                    self.have_chunk && age <= (self.config.max_handback_age_ms * 1e6) as u64;
+                self.have_chunk = self.resend;
                 self.mark(ctx, correction_kind::END, now_ns, "teleop off")?;
             }
         }

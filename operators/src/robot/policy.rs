@@ -329,7 +329,25 @@ fn nonzero_origin(h: &dexflow_schemas::Header) -> u64 {
     }
 }
 
+/// Takes the calling thread out of the node's real-time settings: normal scheduling, any CPU.
+/// The node's `rt:` (SCHED_FIFO, a pinned core, applied before `start`) is for its step; a
+/// 0.35 s query at the same priority on the same core would keep the step from running.
+fn leave_realtime() {
+    // SAFETY: plain syscalls on the calling thread with valid, initialised arguments.
+    unsafe {
+        let param = libc::sched_param { sched_priority: 0 };
+        let _ = libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_OTHER, &param);
+        let mut all: libc::cpu_set_t = std::mem::zeroed();
+        let cpus = libc::sysconf(libc::_SC_NPROCESSORS_CONF).clamp(1, 1024) as usize;
+        for cpu in 0..cpus {
+            libc::CPU_SET(cpu, &mut all);
+        }
+        let _ = libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &all);
+    }
+}
+
 fn worker(model: Model, shared: Arc<Shared>) {
+    leave_realtime();
     let mut obs = Observation {
         points: Vec::new(),
         low_dim: Vec::new(),
@@ -355,7 +373,15 @@ fn worker(model: Model, shared: Arc<Shared>) {
             noise.clone_from(&slot.noise);
         }
         let started = Instant::now();
-        let result = model.query(&obs, &noise);
+        // A panic in the network must not leave the job pending forever (the node would never
+        // answer again): it becomes a failed query.
+        let result =
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| model.query(&obs, &noise)))
+                .unwrap_or_else(|_| {
+                    Err(dexflow_policy::model::ModelError::Input(
+                        "the inference panicked".into(),
+                    ))
+                });
         let took = started.elapsed().as_nanos() as u64;
         let Ok(mut slot) = shared.slot.lock() else {
             return;
