@@ -344,10 +344,10 @@ impl JointMotion {
         self.input.target_position.copy_from_slice(target);
         self.input.target_velocity.fill(0.0);
         self.input.target_acceleration.fill(0.0);
-        let r = self.cycle().map(|p| {
+        let r = self.cycle();
+        if r.is_ok() {
             self.clamp_to_limits();
-            p
-        });
+        }
         match r {
             // Too fast to reach the target without passing a limit: brake this cycle (within the
             // limits), and try again from the slower state in the next.
