@@ -241,6 +241,8 @@ pub fn run(opts: Options) -> Result<()> {
         ok
     }).collect();
     let mut report = json!({ "models": [], "control": {} });
+    // The models that loaded and ran (a broken directory is reported and skipped).
+    let mut measured: Vec<PathBuf> = Vec::new();
     println!("Policy query (encoder once + 10 DDIM steps), one thread:");
     println!(
         "{:<34} {:>10} {:>9} {:>9} {:>9} {:>9} {:>9} {:>12} {:>7}",
@@ -252,7 +254,13 @@ pub fn run(opts: Options) -> Result<()> {
         } else {
             opts.queries
         };
-        let mut t = measure_tract(dir, queries)?;
+        let mut t = match measure_tract(dir, queries) {
+            Ok(t) => t,
+            Err(e) => {
+                eprintln!("bench policy: {}: {e:#}; skipped", dir.display());
+                continue;
+            }
+        };
         if opts.onnxruntime {
             t["onnxruntime"] = measure_onnxruntime(&opts.python, dir, queries);
         }
@@ -274,6 +282,7 @@ pub fn run(opts: Options) -> Result<()> {
             println!("  onnxruntime: {e}");
         }
         report["models"].as_array_mut().expect("array").push(t);
+        measured.push(dir.clone());
     }
 
     println!(
@@ -292,7 +301,7 @@ pub fn run(opts: Options) -> Result<()> {
         "queries"
     );
     let mut runs = vec![("nothing".to_string(), control_loop(opts.duration)?)];
-    for dir in &models {
+    for dir in &measured {
         runs.push((
             format!("inference, {}", dir.display()),
             control_loop_beside(dir, opts.duration)?,
