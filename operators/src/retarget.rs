@@ -526,11 +526,7 @@ impl Operator for Retarget {
             // Hand.
             let hand_sample = s.hand.filter(|h| recent(h.header.capture_ns));
             let solution: Option<HandSolution> = hand_sample.map(|h| {
-                origin = origin.min(if h.header.origin_ns != 0 {
-                    h.header.origin_ns
-                } else {
-                    h.header.capture_ns
-                });
+                origin = origin.min(h.header.origin());
                 capture = capture.max(h.header.capture_ns);
                 let targets = fingertip_targets(&s.mapping, &h);
                 let ik = &mut hand_ik[i];
@@ -598,11 +594,7 @@ impl Operator for Retarget {
             let arm = &mut arm_ik[i];
             match wrist_sample {
                 Some(p) => {
-                    origin = origin.min(if p.header.origin_ns != 0 {
-                        p.header.origin_ns
-                    } else {
-                        p.header.capture_ns
-                    });
+                    origin = origin.min(p.header.origin());
                     capture = capture.max(p.header.capture_ns);
                     let [x, y, z, w] = p.orientation;
                     let world_wrist =

@@ -3,7 +3,7 @@
 //! counted under its reason (`dexflow top` shows the counts) and never reaches the operator's
 //! logic, so nothing downstream sees it.
 
-use dexflow_runtime::operator::{Ctx, PortDecl, RejectReason};
+use dexflow_runtime::operator::{Ctx, InitError, PortDecl, RejectReason};
 use dexflow_schemas::{COLOR_RGB8, DEPTH_U16_MM, HandJoints, Pose, RgbdHeader, RobotState};
 
 /// A quaternion whose norm differs from 1 by more than this is rejected; within it, it is
@@ -101,6 +101,15 @@ pub fn hand(h: &HandJoints) -> Result<HandJoints, Fault> {
         *dst = q.map(|v| v as f32);
     }
     Ok(out)
+}
+
+/// Checks config durations: each `(field, value)` must be a positive, finite number of ms; the
+/// first that is not is the error, naming its field.
+pub fn positive_ms(fields: &[(&str, f64)]) -> Result<(), InitError> {
+    match fields.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
+        Some((field, _)) => Err(InitError::config(field, "must be a positive number of ms")),
+        None => Ok(()),
+    }
 }
 
 /// Checks a robot state (finite joints, velocities and poses; unit quaternions), returning it

@@ -16,7 +16,7 @@
 #![allow(clippy::needless_range_loop)]
 
 mod support;
-use support::launch;
+use support::{iox_config, launch};
 
 use std::cell::RefCell;
 use std::collections::VecDeque;
@@ -124,9 +124,7 @@ struct Rig {
 }
 
 fn rig(name: &str, config: serde_json::Value) -> Rig {
-    let mut cfg = iceoryx2::config::Config::global_config().clone();
-    cfg.global.prefix =
-        FileName::new(format!("dfct_{}_{name}_", std::process::id()).as_bytes()).unwrap();
+    let cfg = iox_config("dfct", name);
     let s = |n: &str, o: &str| format!("dexflow/{name}/{n}/{o}");
     let feed = Host::launch(
         launch(
@@ -186,7 +184,7 @@ fn rig(name: &str, config: serde_json::Value) -> Rig {
         },
     )
     .unwrap();
-    let side_limits = |side| Limits::franka().join(&Limits::leap(side), "hand_");
+    let side_limits = Limits::side;
     Rig {
         feed,
         node,

@@ -16,7 +16,7 @@
 //! No figure here is a wall-clock duration: time is the step times chosen by the test.
 
 mod support;
-use support::launch;
+use support::{iox_config, launch};
 
 use std::cell::RefCell;
 use std::collections::VecDeque;
@@ -128,9 +128,7 @@ struct Rig {
 }
 
 fn rig(name: &str, config: serde_json::Value) -> Rig {
-    let mut cfg = iceoryx2::config::Config::global_config().clone();
-    cfg.global.prefix =
-        FileName::new(format!("dfcor_{}_{name}_", std::process::id()).as_bytes()).unwrap();
+    let cfg = iox_config("dfcor", name);
     let s = |n: &str, o: &str| format!("dexflow/{name}/{n}/{o}");
     let feed = Host::launch(
         launch(

@@ -18,7 +18,7 @@
 //! wall-clock duration.
 
 mod support;
-use support::edge;
+use support::{edge, iox_config};
 
 use std::cell::RefCell;
 use std::collections::BTreeMap;
@@ -85,10 +85,7 @@ struct Rig {
 }
 
 fn iceoryx_config(name: &str) -> iceoryx2::config::Config {
-    let mut cfg = iceoryx2::config::Config::global_config().clone();
-    cfg.global.prefix =
-        FileName::new(format!("dfpedal_{}_{name}_", std::process::id()).as_bytes()).unwrap();
-    cfg
+    iox_config("dfpedal", name)
 }
 
 fn pedal_launch(name: &str, config: serde_json::Value, rate_hz: f64) -> NodeLaunch {

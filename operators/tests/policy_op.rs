@@ -17,6 +17,9 @@
 //! a short sleep in between until the chunk arrives, a bounded number of steps. No figure here is
 //! a wall-clock duration.
 
+mod support;
+use support::iox_config;
+
 use std::cell::RefCell;
 use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
@@ -187,9 +190,7 @@ struct Rig {
 }
 
 fn rig(name: &str, seed: u64) -> Rig {
-    let mut cfg = iceoryx2::config::Config::global_config().clone();
-    cfg.global.prefix =
-        FileName::new(format!("dfpol_{}_{name}_", std::process::id()).as_bytes()).unwrap();
+    let cfg = iox_config("dfpol", name);
     let s = |n: &str, o: &str| format!("dexflow/{name}/{n}/{o}");
     let feed = Host::launch(
         launch(

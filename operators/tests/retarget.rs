@@ -17,7 +17,7 @@
 #![allow(clippy::needless_range_loop)]
 
 mod support;
-use support::launch;
+use support::{iox_config, launch};
 
 use std::cell::RefCell;
 use std::collections::VecDeque;
@@ -124,9 +124,7 @@ const INPUTS: [&str; 4] = ["left_hand", "right_hand", "left_wrist", "right_wrist
 
 /// Feed -> retarget -> collect; the retarget node is periodic at `rate_hz`, or input-triggered.
 fn rig(name: &str, config: serde_json::Value, rate_hz: Option<f64>) -> Rig {
-    let mut cfg = iceoryx2::config::Config::global_config().clone();
-    cfg.global.prefix =
-        FileName::new(format!("dfrt_{}_{name}_", std::process::id()).as_bytes()).unwrap();
+    let cfg = iox_config("dfrt", name);
     let s = |n: &str, o: &str| format!("dexflow/{name}/{n}/{o}");
     let feed_ports: Vec<(&str, String)> = INPUTS.iter().map(|p| (*p, s("feed", p))).collect();
     let feed = Host::launch(

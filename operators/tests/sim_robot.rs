@@ -24,7 +24,7 @@
 #![allow(clippy::needless_range_loop)]
 
 mod support;
-use support::launch;
+use support::{iox_config, launch};
 
 use std::cell::RefCell;
 use std::collections::VecDeque;
@@ -117,9 +117,7 @@ struct Rig {
 /// Feed -> robot (periodic at `rate_hz`) -> collect; with `connected` false the robot's command
 /// input is left unconnected (and there is no feed).
 fn rig(name: &str, config: serde_json::Value, rate_hz: f64, connected: bool) -> Rig {
-    let mut cfg = iceoryx2::config::Config::global_config().clone();
-    cfg.global.prefix =
-        FileName::new(format!("dfsim_{}_{name}_", std::process::id()).as_bytes()).unwrap();
+    let cfg = iox_config("dfsim", name);
     let s = |n: &str, o: &str| format!("dexflow/{name}/{n}/{o}");
     let command = [("command", s("feed", "command"))];
     let feed = connected.then(|| {

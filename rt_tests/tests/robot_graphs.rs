@@ -130,8 +130,7 @@ fn side_limits(side: usize) -> dexflow_control::motion::Limits {
     } else {
         HandSide::Right
     };
-    dexflow_control::motion::Limits::franka()
-        .join(&dexflow_control::motion::Limits::leap(hand), "hand_")
+    dexflow_control::motion::Limits::side(hand)
 }
 
 fn side_joints(arm: &[f64; 7], hand: &[f64; 16]) -> Vec<f64> {

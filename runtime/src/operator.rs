@@ -516,11 +516,7 @@ impl<'a> Ctx<'a> {
     }
 
     fn note_origin(&self, h: &Header) {
-        let o = if h.origin_ns != 0 {
-            h.origin_ns
-        } else {
-            h.capture_ns
-        };
+        let o = h.origin();
         if o != 0 && o < self.origin_ns.get() {
             self.origin_ns.set(o);
         }

@@ -44,6 +44,18 @@ pub struct Header {
     pub publish_ns: u64,
 }
 
+impl Header {
+    /// The oldest capture stamp the sample depends on: `origin_ns`, or `capture_ns` when no origin
+    /// was set (a source's own sample).
+    pub fn origin(&self) -> u64 {
+        if self.origin_ns != 0 {
+            self.origin_ns
+        } else {
+            self.capture_ns
+        }
+    }
+}
+
 /// Access to the [`Header`] of a message or of a slice message's fixed part.
 pub trait Stamped {
     /// The header.

@@ -117,6 +117,12 @@ impl Limits {
         }
     }
 
+    /// One side of the robot: the Franka arm's 7 joints, then its LEAP hand's 16 (named
+    /// `hand_<joint>`).
+    pub fn side(side: HandSide) -> Limits {
+        Limits::franka().join(&Limits::leap(side), "hand_")
+    }
+
     /// Two groups as one (an arm and its hand), the second's names prefixed.
     pub fn join(&self, other: &Limits, prefix: &str) -> Limits {
         let cat = |a: &[f64], b: &[f64]| a.iter().chain(b).copied().collect::<Vec<_>>();

@@ -158,11 +158,7 @@ impl Operator for PoseRelay {
             }
             // Keep the upstream stamps: this hop adds no new measurement.
             q.header.capture_ns = p.header.capture_ns;
-            q.header.origin_ns = if p.header.origin_ns != 0 {
-                p.header.origin_ns
-            } else {
-                p.header.capture_ns
-            };
+            q.header.origin_ns = p.header.origin();
             if result.is_ok() {
                 result = ctx.send(out, &q);
             }

@@ -232,10 +232,6 @@ fn measured(s: &RobotState, side: usize, limits: &Limits) -> ([f64; SIDE_DOF], [
     (q, v)
 }
 
-fn side_limits(side: HandSide) -> Limits {
-    Limits::franka().join(&Limits::leap(side), "hand_")
-}
-
 fn iso_of(position: [f64; 3], xyzw: [f64; 4]) -> Iso {
     let [x, y, z, w] = xyzw;
     Iso::new(DQuat::from_xyzw(x, y, z, w), DVec3::from_array(position))
@@ -432,15 +428,11 @@ impl Operator for Controller {
             .requery
             .validate()
             .map_err(|e| InitError::config("requery", e.to_string()))?;
-        for (field, v) in [
+        validate::positive_ms(&[
             ("max_state_age_ms", config.max_state_age_ms),
             ("max_plan_age_ms", config.max_plan_age_ms),
             ("request_timeout_ms", config.request_timeout_ms),
-        ] {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(InitError::config(field, "must be a positive number of ms"));
-            }
-        }
+        ])?;
         let t = &config.table;
         let table_values = [
             t.top_z,
@@ -499,7 +491,7 @@ impl Operator for Controller {
         };
         let arm = || ArmIk::new(Panda::load(), config).map_err(|e| InitError::Other(e.to_string()));
         self.arm_ik = Some([arm()?, arm()?]);
-        self.side_limits = Some([side_limits(HandSide::Left), side_limits(HandSide::Right)]);
+        self.side_limits = Some([Limits::side(HandSide::Left), Limits::side(HandSide::Right)]);
         Ok(())
     }
 
@@ -632,11 +624,7 @@ impl Operator for Controller {
             }
         }
         if let Some(s) = state {
-            command.header.origin_ns = if s.header.origin_ns != 0 {
-                s.header.origin_ns
-            } else {
-                s.header.capture_ns
-            };
+            command.header.origin_ns = s.header.origin();
         }
         if let Some(p) = &self.plan
             && hold.is_none()

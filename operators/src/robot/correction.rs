@@ -212,12 +212,7 @@ impl Operator for Correction {
                 "must be a number of ms, 0 or more",
             ));
         }
-        if !(config.max_human_age_ms.is_finite() && config.max_human_age_ms > 0.0) {
-            return Err(InitError::config(
-                "max_human_age_ms",
-                "must be a positive number of ms",
-            ));
-        }
+        validate::positive_ms(&[("max_human_age_ms", config.max_human_age_ms)])?;
         Ok(Correction {
             actions_in: ports.optional_input("actions"),
             human_in: ports.input("human"),

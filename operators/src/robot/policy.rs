@@ -248,7 +248,7 @@ impl Policy {
             }
             o
         };
-        let mut origin = nonzero_origin(&req.header);
+        let mut origin = req.header.origin();
         let newest = ring_step(0);
         slot.obs.points[(horizon - 1) * pts..horizon * pts].copy_from_slice(&newest.points);
         slot.obs.low_dim[(horizon - 1) * LOW_DIM..horizon * LOW_DIM]
@@ -318,14 +318,6 @@ impl Policy {
         chunk.header.origin_ns = slot.origin_ns;
         drop(slot);
         ctx.send(&self.actions, &*self.chunk)
-    }
-}
-
-fn nonzero_origin(h: &dexflow_schemas::Header) -> u64 {
-    if h.origin_ns != 0 {
-        h.origin_ns
-    } else {
-        h.capture_ns
     }
 }
 
@@ -410,15 +402,11 @@ impl Operator for Policy {
     type State = ();
 
     fn new(config: PolicyConfig, ports: &mut PortDecl) -> Result<Self, InitError> {
-        for (field, v) in [
+        validate::positive_ms(&[
             ("max_obs_age_ms", config.max_obs_age_ms),
             ("max_request_age_ms", config.max_request_age_ms),
             ("obs_period_ms", config.obs_period_ms),
-        ] {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(InitError::config(field, "must be a positive number of ms"));
-            }
-        }
+        ])?;
         let dir = PathBuf::from(&config.model);
         let meta = Metadata::load(&dir).map_err(|e| InitError::config("model", e.to_string()))?;
         if meta.action_dim != ACTION_DIM || meta.low_dim != LOW_DIM || meta.point_dim != 6 {
@@ -541,7 +529,7 @@ impl Operator for Policy {
                     Self::pack_points(&mut step.points, points, self.meta.point_dim);
                     step.low = low_dim(&s);
                     step.stamp_ns = s.header.capture_ns;
-                    step.origin_ns = nonzero_origin(&s.header).min(nonzero_origin(&h.header));
+                    step.origin_ns = s.header.origin().min(h.header.origin());
                     self.appended += 1;
                 }
                 None => ctx.reject(self.no_cloud),

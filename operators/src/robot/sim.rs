@@ -272,7 +272,7 @@ pub fn side_limits(i: usize) -> Limits {
     } else {
         HandSide::Right
     };
-    Limits::franka().join(&Limits::leap(side), "leap_")
+    Limits::side(side)
 }
 
 #[derive(Debug)]
@@ -487,11 +487,7 @@ impl SimBimanual {
             }
         }
         self.holding = false;
-        self.tracking_origin_ns = if c.header.origin_ns != 0 {
-            c.header.origin_ns
-        } else {
-            c.header.capture_ns
-        };
+        self.tracking_origin_ns = c.header.origin();
     }
 }
 

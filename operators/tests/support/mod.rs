@@ -7,6 +7,7 @@ use std::collections::BTreeMap;
 
 use dexflow_runtime::launch::{InputLaunch, NodeLaunch};
 use dexflow_runtime::port::EdgeParams;
+use iceoryx2::prelude::*;
 
 /// An edge on `service` with room for the tests' bursts.
 pub fn edge(service: String) -> EdgeParams {
@@ -52,4 +53,13 @@ pub fn launch(
             .collect(),
         ..NodeLaunch::new(graph, node)
     }
+}
+
+/// The iceoryx2 configuration of one test: the global one with a prefix of its own (`tag`, the
+/// process id and `name`), so tests running at once never share a service.
+pub fn iox_config(tag: &str, name: &str) -> iceoryx2::config::Config {
+    let mut cfg = iceoryx2::config::Config::global_config().clone();
+    cfg.global.prefix =
+        FileName::new(format!("{tag}_{}_{name}_", std::process::id()).as_bytes()).unwrap();
+    cfg
 }

@@ -22,6 +22,8 @@ use dexflow_policy::model::{Model, Observation};
 use dexflow_runtime::clock::{now_ns, sleep_until_ns};
 use serde_json::{Value, json};
 
+use crate::bench_ik::{pct, sorted};
+
 /// Options of the benchmark.
 #[derive(Debug)]
 pub struct Options {
@@ -37,19 +39,6 @@ pub struct Options {
     pub python: String,
     /// Write the figures here as JSON.
     pub json: Option<PathBuf>,
-}
-
-fn pct(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let rank = ((p / 100.0) * sorted.len() as f64).ceil() as usize;
-    sorted[rank.clamp(1, sorted.len()) - 1]
-}
-
-fn sorted(mut v: Vec<f64>) -> Vec<f64> {
-    v.sort_by(f64::total_cmp);
-    v
 }
 
 /// A plausible observation for `model`: points on a plane in front of the camera, low-dim values
@@ -155,13 +144,7 @@ fn control_loop(duration: Duration) -> Result<Value> {
         start[s][..7].copy_from_slice(&PANDA_READY);
         start[s][7..].copy_from_slice(&leap_rest(sides[s]));
     }
-    let new_motion = |s: usize| {
-        JointMotion::new(
-            Limits::franka().join(&Limits::leap(sides[s]), "hand_"),
-            0.05,
-            &start[s],
-        )
-    };
+    let new_motion = |s: usize| JointMotion::new(Limits::side(sides[s]), 0.05, &start[s]);
     let mut motion = [new_motion(0)?, new_motion(1)?];
     let period = 50_000_000u64;
     let stop = AtomicBool::new(false);
