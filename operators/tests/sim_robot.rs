@@ -4,7 +4,7 @@
 //!    posture, within the noise, and its end-effector poses are the wrist FK of its joints;
 //! 2. a joint command: no motion until the latency has passed (counted in ticks, at 100 Hz and at
 //!    20 Hz), then convergence, never faster than the velocity limits, never outside the
-//!    position limits (also for targets exactly at a limit), the command's origin stamp carried;
+//!    position limits (also for targets exactly at a limit), every state its own origin;
 //! 3. an end-effector command made from the FK of known joints: reached within 1 mm;
 //! 4. HOLD while moving fast: the joints brake to a stop short of the old target, stay there, and
 //!    never leave their limits;
@@ -393,12 +393,10 @@ fn follows_a_joint_command_after_the_latency_within_the_limits() {
             lag_ticks,
             "first motion {lag_ticks} ticks after the command at {rate} Hz, {latency_ms} ms"
         );
-        // The command's origin flows through while it is tracked.
-        for s in &states[..sent] {
+        // A measurement is an origin of its own, before and while a command is tracked (the
+        // command's origin must not circle back through the controller).
+        for s in &states {
             assert_eq!(s.header.origin_ns, s.header.capture_ns);
-        }
-        for s in &states[sent..] {
-            assert_eq!(s.header.origin_ns, T0 - 7 * MS);
         }
         // Converged (within the noise) and at rest at the end.
         let last = states.last().unwrap();

@@ -6,6 +6,7 @@
 //! 3776 counters (about 30 KiB) allocated once. Recording is a few integer operations and never
 //! allocates, so it can sit inside a real-time loop.
 
+use dexflow_schemas::ZeroCopySend;
 use serde::{Deserialize, Serialize};
 
 /// log2 of the number of sub-buckets per power of two.
@@ -13,8 +14,9 @@ const SUB_BUCKET_BITS: u32 = 6;
 const SUB_BUCKETS: usize = 1 << SUB_BUCKET_BITS;
 /// Values below this are counted exactly, one bucket per value.
 const EXACT_LIMIT: usize = 2 * SUB_BUCKETS;
-/// One group of 64 for every bit position from 7 to 63, plus the 128 exact buckets.
-const BUCKETS: usize = (u64::BITS - SUB_BUCKET_BITS) as usize * SUB_BUCKETS + SUB_BUCKETS;
+/// Counters of a histogram: one group of 64 for every bit position from 7 to 63, plus the 128
+/// exact buckets.
+pub const BUCKETS: usize = (u64::BITS - SUB_BUCKET_BITS) as usize * SUB_BUCKETS + SUB_BUCKETS;
 
 /// A histogram of `u64` values with exact count, min, max and mean, and quantiles within 1/64.
 ///
@@ -182,6 +184,74 @@ impl Histogram {
             })
     }
 
+    /// Copies this histogram into its shared-memory form (no allocation).
+    pub fn write_to(&self, data: &mut HistogramData) {
+        data.counts.copy_from_slice(&self.counts[..]);
+        data.count = self.count;
+        data.sum_low = self.sum as u64;
+        data.sum_high = (self.sum >> 64) as u64;
+        data.min = self.min;
+        data.max = self.max;
+    }
+
+    /// The histogram a [`HistogramData`] holds.
+    pub fn from_data(data: &HistogramData) -> Self {
+        let mut h = Self::new();
+        h.counts.copy_from_slice(&data.counts);
+        h.count = data.count;
+        h.sum = u128::from(data.sum_low) | (u128::from(data.sum_high) << 64);
+        h.min = data.min;
+        h.max = data.max;
+        h
+    }
+
+    /// What was recorded after `earlier`, a copy of this same histogram taken before: bucket
+    /// counts, count and sum exactly; min and max from the outermost non-empty buckets (the
+    /// lowest value of the lowest one and the highest of the highest, clamped to this
+    /// histogram's exact extremes), so a window's min may be understated and its max overstated
+    /// by up to one bucket's width (1/64). Counts `earlier` has that
+    /// this one lacks (a histogram that was restarted) leave this one unchanged.
+    ///
+    /// # Example
+    /// ```
+    /// use dexflow_runtime::histogram::Histogram;
+    /// let mut h = Histogram::new();
+    /// h.record(10);
+    /// let before = h.clone();
+    /// h.record(20);
+    /// h.record(30);
+    /// let window = h.since(&before);
+    /// assert_eq!((window.count(), window.min(), window.max()), (2, 20, 30));
+    /// ```
+    pub fn since(&self, earlier: &Histogram) -> Histogram {
+        let restarted = self
+            .counts
+            .iter()
+            .zip(earlier.counts.iter())
+            .any(|(now, then)| then > now);
+        if restarted || earlier.count > self.count {
+            return self.clone();
+        }
+        let mut d = Histogram::new();
+        for (slot, (now, then)) in d
+            .counts
+            .iter_mut()
+            .zip(self.counts.iter().zip(earlier.counts.iter()))
+        {
+            *slot = now - then;
+        }
+        d.count = self.count - earlier.count;
+        d.sum = self.sum.saturating_sub(earlier.sum);
+        if let (Some(first), Some(last)) = (
+            d.counts.iter().position(|c| *c > 0),
+            d.counts.iter().rposition(|c| *c > 0),
+        ) {
+            d.min = bucket_bounds(first).0.max(self.min);
+            d.max = bucket_bounds(last).1.min(self.max);
+        }
+        d
+    }
+
     /// The count, extremes, mean and the usual latency quantiles in one serialisable value.
     ///
     /// # Example
@@ -246,6 +316,37 @@ pub struct Summary {
     pub max: u64,
     /// Arithmetic mean.
     pub mean: f64,
+}
+
+/// A [`Histogram`] as plain data, for shared memory (the per-node histograms a benchmark reads).
+#[repr(C)]
+#[derive(Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[type_name("dexflow.HistogramData.v1")]
+pub struct HistogramData {
+    /// Values recorded.
+    pub count: u64,
+    /// Low 64 bits of the sum of the values.
+    pub sum_low: u64,
+    /// High 64 bits of the sum of the values.
+    pub sum_high: u64,
+    /// Smallest value (`u64::MAX` when empty).
+    pub min: u64,
+    /// Largest value.
+    pub max: u64,
+    /// Bucket counters.
+    pub counts: [u64; BUCKETS],
+}
+// SAFETY: integers only; all-zero bytes are an empty histogram's counters.
+unsafe impl dexflow_schemas::Plain for HistogramData {}
+
+impl std::fmt::Debug for HistogramData {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("HistogramData")
+            .field("count", &self.count)
+            .field("min", &self.min)
+            .field("max", &self.max)
+            .finish_non_exhaustive()
+    }
 }
 
 /// The bucket of `value`. Below 128 it is the value itself; above, the position of the leading

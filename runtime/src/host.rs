@@ -24,9 +24,114 @@ use crate::operator::{
 };
 use crate::port::{EdgeParams, PortError, Transport, event_service};
 use crate::stats::{
-    InputStats, LatencyFigures, MAX_REPORTED_INPUTS, MAX_REPORTED_REJECTS, NodeStats, RejectStats,
-    node_state,
+    HISTOGRAM_PERIOD_NS, InputStats, LatencyFigures, MAX_HISTOGRAM_INPUTS, MAX_REPORTED_INPUTS,
+    MAX_REPORTED_REJECTS, NodeHistograms, NodeStats, RejectStats, node_state,
 };
+
+/// Environment variable that injects slow steps into named nodes of a benchmark run
+/// (`dexflow bench GRAPH`; ignored, with a warning, by any other run), for the real-time tests:
+/// `NODE:slow=MS,at=STEP,every=N,times=K`, several separated by `;`. After its operator's step
+/// number `at` (default 0), then every `every` steps (default: only once), `times` times in all
+/// (default 1), node `NODE` sleeps `MS` milliseconds (at most 60000) before the step counts as
+/// done: the step overruns as a slow operator's would, though its outputs were already sent. A
+/// node with an injection says so on stderr at start.
+pub const FAULTS_ENV: &str = "DEXFLOW_FAULTS";
+
+/// Slow steps injected into one node ([`FAULTS_ENV`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SlowSteps {
+    /// Length of the added sleep.
+    pub sleep: Duration,
+    /// First slow step.
+    pub at: u64,
+    /// Steps between slow steps (0: only one).
+    pub every: u64,
+    /// Slow steps in all.
+    pub times: u64,
+}
+
+impl SlowSteps {
+    /// The injection [`FAULTS_ENV`]'s value `spec` asks of node `node`, if any.
+    ///
+    /// # Example
+    /// ```
+    /// use dexflow_runtime::host::SlowSteps;
+    /// let s = SlowSteps::parse("robot:slow=5,at=3;control:slow=120,at=60,every=20,times=3", "control")
+    ///     .unwrap()
+    ///     .unwrap();
+    /// assert_eq!((s.at, s.every, s.times), (60, 20, 3));
+    /// assert!(s.is_slow(80) && !s.is_slow(81) && !s.is_slow(120));
+    /// assert_eq!(SlowSteps::parse("robot:slow=5", "control"), Ok(None));
+    /// ```
+    pub fn parse(spec: &str, node: &str) -> Result<Option<SlowSteps>, String> {
+        for entry in spec.split(';').map(str::trim).filter(|e| !e.is_empty()) {
+            let Some((name, args)) = entry.split_once(':') else {
+                return Err(format!(
+                    "{FAULTS_ENV} entry `{entry}`: expected NODE:slow=MS[,at=STEP][,every=N][,times=K]"
+                ));
+            };
+            if name.trim() != node {
+                continue;
+            }
+            let mut s = SlowSteps {
+                sleep: Duration::ZERO,
+                at: 0,
+                every: 0,
+                times: 1,
+            };
+            let mut slow = false;
+            for kv in args.split(',').map(str::trim) {
+                let (k, v) = kv.split_once('=').unwrap_or((kv, ""));
+                let count = |v: &str| -> Result<u64, String> {
+                    v.parse::<u64>().map_err(|_| {
+                        format!("{FAULTS_ENV} entry `{entry}`: `{k}` must be a whole number >= 0, not `{v}`")
+                    })
+                };
+                match k {
+                    "slow" => {
+                        let ms = v
+                            .trim_end_matches("ms")
+                            .parse::<f64>()
+                            .ok()
+                            .filter(|x| (0.0..=60_000.0).contains(x))
+                            .ok_or_else(|| {
+                                format!("{FAULTS_ENV} entry `{entry}`: `slow` must be 0 to 60000 ms, not `{v}`")
+                            })?;
+                        s.sleep = Duration::from_secs_f64(ms / 1e3);
+                        slow = true;
+                    }
+                    "at" => s.at = count(v)?,
+                    "every" => s.every = count(v)?,
+                    "times" => s.times = count(v)?,
+                    _ => {
+                        return Err(format!(
+                            "{FAULTS_ENV} entry `{entry}`: unknown key `{k}` (slow, at, every, times)"
+                        ));
+                    }
+                }
+            }
+            if !slow {
+                return Err(format!(
+                    "{FAULTS_ENV} entry `{entry}`: `slow=MS` is missing"
+                ));
+            }
+            return Ok(Some(s));
+        }
+        Ok(None)
+    }
+
+    /// Whether step number `step` (counted from 0) is a slow one.
+    pub fn is_slow(&self, step: u64) -> bool {
+        if step < self.at {
+            return false;
+        }
+        let since = step - self.at;
+        if self.every == 0 {
+            return since == 0 && self.times > 0;
+        }
+        since.is_multiple_of(self.every) && since / self.every < self.times
+    }
+}
 
 /// How often statistics are published and housekeeping runs.
 pub const HOUSEKEEPING_NS: u64 = 200_000_000;
@@ -128,6 +233,11 @@ pub struct Host<S: Transport, O: Operator> {
     /// Node-deadline misses counted for an input-triggered node since its last step.
     idle_misses: u64,
     rt_applied: u32,
+    /// Full histograms for a benchmark, when the launch asks for them.
+    hist_publisher: Option<Publisher<S, NodeHistograms, ()>>,
+    next_hist_ns: u64,
+    /// Slow steps injected by [`FAULTS_ENV`].
+    faults: Option<SlowSteps>,
 }
 
 impl<S: Transport, O: Operator> core::fmt::Debug for Host<S, O> {
@@ -300,6 +410,39 @@ where
             .create()
             .map_err(|e| transport(&e))?;
 
+        let hist_publisher = if launch.bench {
+            Some(
+                crate::stats::open_histograms_service(&node, &launch.graph, &launch.node)
+                    .map_err(|e| transport(&e))?
+                    .publisher_builder()
+                    .create()
+                    .map_err(|e| transport(&e))?,
+            )
+        } else {
+            None
+        };
+        let faults = match std::env::var(FAULTS_ENV) {
+            Ok(spec) if launch.bench => {
+                SlowSteps::parse(&spec, &launch.node).map_err(|message| HostError::Wiring {
+                    node: name.clone(),
+                    message,
+                })?
+            }
+            Ok(_) => {
+                eprintln!(
+                    "node `{name}`: {FAULTS_ENV} is set but ignored: faults are injected only in `dexflow bench` runs"
+                );
+                None
+            }
+            Err(_) => None,
+        };
+        if let Some(f) = &faults {
+            eprintln!(
+                "node `{name}`: {FAULTS_ENV}: steps from {} every {} ({} in all) sleep {:?} more",
+                f.at, f.every, f.times, f.sleep
+            );
+        }
+
         operator.start().map_err(|source| HostError::Init {
             node: name.clone(),
             source,
@@ -330,6 +473,9 @@ where
             rejects: decl.rejects.iter().map(|_| Cell::new(0)).collect(),
             idle_misses: 0,
             rt_applied: 2,
+            hist_publisher,
+            next_hist_ns: now,
+            faults,
         })
     }
 
@@ -445,6 +591,11 @@ where
             decl: self.decl_id,
         };
         let r = self.operator.step(&mut ctx);
+        if let Some(f) = &self.faults
+            && f.is_slow(self.steps)
+        {
+            std::thread::sleep(f.sleep);
+        }
         let took = now_ns().saturating_sub(t0);
         self.step_ns.record(took);
         self.steps += 1;
@@ -519,8 +670,63 @@ where
             .map_or(0, |i| self.rejects[i].get())
     }
 
+    /// Publishes the full histograms (benchmark runs), written in place in shared memory.
+    fn publish_histograms(&mut self, now: u64) {
+        let Some(publisher) = self.hist_publisher.as_ref() else {
+            return;
+        };
+        let Ok(mut sample) = publisher.loan_uninit() else {
+            return;
+        };
+        let ptr = sample.payload_mut().as_mut_ptr();
+        // SAFETY: `NodeHistograms` is plain data, so once zeroed every byte (padding and unused
+        // input slots included) is initialised and valid; the loaned sample is exclusively ours
+        // until sent. (Zeroing and filling ~300 KB is the benchmark's own cost on the node: tens
+        // of microseconds every 0.5 s, after a step.)
+        let h = unsafe {
+            core::ptr::write_bytes(ptr, 0, 1);
+            &mut *ptr
+        };
+        h.header = Header {
+            seq: self.steps,
+            capture_ns: now,
+            origin_ns: now,
+            publish_ns: now,
+        };
+        h.node = FrameName::new(&self.launch.node);
+        h.pid = std::process::id();
+        h.steps = self.steps;
+        h.skipped_ticks = self.stats.skipped_ticks;
+        h.misses = self.stats.misses;
+        h.held = self.stats.held;
+        h.step_errors = self.stats.step_errors;
+        self.step_ns.write_to(&mut h.step);
+        self.jitter_ns.write_to(&mut h.jitter);
+        let n = self.info.len().min(MAX_HISTOGRAM_INPUTS);
+        h.input_count = n as u32;
+        for (i, (info, slot)) in self.info.iter().zip(&self.inputs).take(n).enumerate() {
+            h.input_names[i] = FrameName::new(&info.name);
+            h.input_received[i] = slot.received.get();
+            h.input_misses[i] = info.stats.misses;
+            if slot.mode == InputMode::Queued {
+                h.input_dropped[i] = slot.dropped.get();
+                h.input_superseded[i] = info.stats.superseded;
+            } else {
+                h.input_superseded[i] = info.stats.superseded + slot.dropped.get();
+            }
+            slot.latency.borrow().write_to(&mut h.inputs[i]);
+        }
+        // SAFETY: initialised above.
+        let sample = unsafe { sample.assume_init() };
+        let _ = sample.send();
+    }
+
     /// Publishes statistics and runs the operator's housekeeping when due.
     fn housekeeping(&mut self, now: u64, force: bool) {
+        if self.hist_publisher.is_some() && (force || now >= self.next_hist_ns) {
+            self.next_hist_ns = now + HISTOGRAM_PERIOD_NS;
+            self.publish_histograms(now);
+        }
         if !force && now < self.next_housekeeping_ns {
             return;
         }

@@ -61,6 +61,9 @@ pub struct NodeLaunch {
     pub ready_timeout_s: f64,
     /// Host the node is placed on.
     pub host: String,
+    /// Publish full histograms for a benchmark (`dexflow bench GRAPH`).
+    #[serde(default)]
+    pub bench: bool,
 }
 
 impl NodeLaunch {
@@ -84,6 +87,7 @@ impl NodeLaunch {
             restart: RestartSpec::default(),
             ready_timeout_s: 10.0,
             host: crate::graph::LOCAL_HOST.to_owned(),
+            bench: false,
         }
     }
 }
@@ -230,6 +234,7 @@ pub fn plan(g: &CheckedGraph) -> BTreeMap<String, NodeLaunch> {
                 restart: spec.restart.clone(),
                 ready_timeout_s: spec.ready_timeout_s.unwrap_or(10.0),
                 host: checked.host.clone(),
+                bench: false,
             },
         );
     }

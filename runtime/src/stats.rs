@@ -7,7 +7,7 @@ use dexflow_schemas::{FrameName, Header, Plain, Stamped, ZeroCopySend};
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
-use crate::histogram::Histogram;
+use crate::histogram::{Histogram, HistogramData};
 use crate::launch::stats_service;
 
 /// Opens (or creates) a node's statistics service. The host publishes on it and the supervisor
@@ -165,3 +165,88 @@ impl Stamped for NodeStats {
 }
 unsafe impl Plain for NodeStats {}
 impl dexflow_schemas::Message for NodeStats {}
+
+/// Inputs whose full latency histograms a node publishes in [`NodeHistograms`].
+pub const MAX_HISTOGRAM_INPUTS: usize = 8;
+
+/// How often a node in a benchmark publishes its [`NodeHistograms`].
+pub const HISTOGRAM_PERIOD_NS: u64 = 500_000_000;
+
+/// Service name of a node's full histograms (published only in benchmark runs).
+pub fn histograms_service(graph: &str, node: &str) -> String {
+    format!("dexflow/{graph}/_hist/{node}")
+}
+
+/// A node's full histograms and counters since it started, published about twice a second
+/// (every [`HISTOGRAM_PERIOD_NS`], at the first housekeeping after it) in benchmark runs (`dexflow bench GRAPH`) on `dexflow/<graph>/_hist/<node>`. A reader takes the
+/// difference of two samples for the figures of the time between them
+/// ([`Histogram::since`]).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("dexflow.NodeHistograms.v1")]
+pub struct NodeHistograms {
+    /// `capture_ns`: when the histograms were read.
+    pub header: Header,
+    /// Node id.
+    pub node: FrameName,
+    /// Process id.
+    pub pid: u32,
+    /// Inputs in use in the per-input arrays.
+    pub input_count: u32,
+    /// Steps taken.
+    pub steps: u64,
+    /// Periodic ticks skipped because a step overran.
+    pub skipped_ticks: u64,
+    /// Node deadline misses.
+    pub misses: u64,
+    /// Steps skipped by the `hold` miss policy.
+    pub held: u64,
+    /// Steps that returned an error.
+    pub step_errors: u64,
+    /// Input port names.
+    pub input_names: [FrameName; MAX_HISTOGRAM_INPUTS],
+    /// Samples received per input.
+    pub input_received: [u64; MAX_HISTOGRAM_INPUTS],
+    /// Samples lost before a queued input received them (sequence gaps).
+    pub input_dropped: [u64; MAX_HISTOGRAM_INPUTS],
+    /// Samples replaced by newer ones before a step read them (latest-value inputs).
+    pub input_superseded: [u64; MAX_HISTOGRAM_INPUTS],
+    /// Input deadline misses.
+    pub input_misses: [u64; MAX_HISTOGRAM_INPUTS],
+    /// Step duration.
+    pub step: HistogramData,
+    /// Lateness of periodic wake-ups.
+    pub jitter: HistogramData,
+    /// Publish-to-receive latency per input.
+    pub inputs: [HistogramData; MAX_HISTOGRAM_INPUTS],
+}
+unsafe impl Plain for NodeHistograms {}
+
+impl Stamped for NodeHistograms {
+    fn header(&self) -> &Header {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        &mut self.header
+    }
+}
+impl dexflow_schemas::Message for NodeHistograms {}
+
+/// Opens (or creates) a node's histogram service; the node publishes, a benchmark subscribes.
+pub fn open_histograms_service<S: Service>(
+    node: &Node<S>,
+    graph: &str,
+    node_id: &str,
+) -> Result<PortFactory<S, NodeHistograms, ()>, String> {
+    let name =
+        ServiceName::new(&histograms_service(graph, node_id)).map_err(|e| format!("{e:?}"))?;
+    node.service_builder(&name)
+        .publish_subscribe::<NodeHistograms>()
+        .enable_safe_overflow(true)
+        .history_size(1)
+        .subscriber_max_buffer_size(1)
+        .max_subscribers(2)
+        .max_publishers(2)
+        .open_or_create()
+        .map_err(|e| format!("histogram service of node `{node_id}`: {e:?}"))
+}

@@ -38,6 +38,8 @@ pub struct RunOptions {
     pub verbose: bool,
     /// Nodes not to start (their streams come from elsewhere, e.g. `dexflow replay`).
     pub exclude: std::collections::BTreeSet<String>,
+    /// Have every node publish its full histograms (`dexflow bench GRAPH`).
+    pub bench: bool,
 }
 
 /// Why a run failed.
@@ -255,6 +257,9 @@ pub fn run(graph: &CheckedGraph, opts: &RunOptions) -> Result<RunSummary, RunErr
 
     let mut launches = plan(graph);
     launches.retain(|id, _| !opts.exclude.contains(id));
+    for l in launches.values_mut() {
+        l.bench = opts.bench;
+    }
     if let Some(h) = &opts.host {
         launches.retain(|_, l| &l.host == h);
         if launches.is_empty() {

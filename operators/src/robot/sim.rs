@@ -46,9 +46,10 @@
 //! Output `state` ([`RobotState`]): the measured joints (with noise), the joint velocities, each
 //! arm's end-effector pose `fk_wrist(measured arm joints)` (the LEAP wrist: the flange times
 //! [`DEFAULT_MOUNT`](crate::retarget::DEFAULT_MOUNT)) in its own base frame, orientation x, y, z,
-//! w, and the hands' measured joints. `capture_ns` is the step time; `origin_ns` is the origin of
-//! the command being tracked (so end-to-end latency flows through the loop), or left to the host
-//! before the first command and while holding.
+//! w, and the hands' measured joints. `capture_ns` is the step time and `origin_ns` the same: a
+//! measurement starts a chain of its own. (Carrying the tracked command's origin would close the
+//! feedback loop on the stamps: the controller's next command takes the older of the state's and
+//! the plan's origins, so the first command's origin would be inherited forever.)
 //!
 //! The URDFs are read when the node is created (the limits check the start postures) and the IK
 //! and the plants are built in `start`; a step allocates nothing.
@@ -319,8 +320,6 @@ pub struct SimBimanual {
     reasons: SimReasons,
     command_order: validate::Stream,
     holding: bool,
-    /// Origin of the command being tracked (0: none).
-    tracking_origin_ns: u64,
     /// First step time, for a node run without a period.
     first_ns: Option<u64>,
     /// Commands the plants dropped (too many in flight), as last reported.
@@ -447,7 +446,6 @@ impl SimBimanual {
             // The plants are commanded to where they are in every step while holding.
             self.command_order = order;
             self.holding = true;
-            self.tracking_origin_ns = 0;
             return;
         }
         // TRACK: nothing is applied unless the whole command is valid.
@@ -487,7 +485,6 @@ impl SimBimanual {
             }
         }
         self.holding = false;
-        self.tracking_origin_ns = c.header.origin();
     }
 }
 
@@ -526,7 +523,6 @@ impl Operator for SimBimanual {
             reasons,
             command_order: validate::Stream::default(),
             holding: false,
-            tracking_origin_ns: 0,
             first_ns: None,
             reported_drops: 0,
             config,
@@ -553,7 +549,6 @@ impl Operator for SimBimanual {
             side.measured = side.start;
         }
         self.holding = false;
-        self.tracking_origin_ns = 0;
         self.first_ns = None;
         Ok(())
     }
@@ -602,7 +597,7 @@ impl Operator for SimBimanual {
         };
         let mut state = RobotState::zeroed();
         state.header.capture_ns = now;
-        state.header.origin_ns = self.tracking_origin_ns;
+        state.header.origin_ns = now;
         for (i, side) in self.sides.iter().enumerate() {
             let Some(plant) = side.plant.as_ref() else {
                 continue;

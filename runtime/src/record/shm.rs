@@ -98,3 +98,21 @@ pub fn publish(port: &mut dyn OutputPort, sample: &Sample) -> Result<(), SendFai
         Sample::RetargetStatus(m) => fixed(port, m),
     }
 }
+
+/// Bytes a held sample of `kind` occupies in shared memory: the fixed message, or a slice
+/// message's header and elements.
+pub fn payload_bytes(kind: Kind, raw: &RawSample) -> usize {
+    use core::mem::size_of;
+    match kind {
+        Kind::Pose => size_of::<Pose>(),
+        Kind::HandJoints => size_of::<HandJoints>(),
+        Kind::Rgbd => size_of::<RgbdHeader>() + raw.len,
+        Kind::PointCloud => size_of::<PointCloudHeader>() + raw.len * size_of::<ColoredPoint>(),
+        Kind::RobotState => size_of::<RobotState>(),
+        Kind::RobotCommand => size_of::<RobotCommand>(),
+        Kind::ActionChunk => size_of::<ActionChunk>(),
+        Kind::StreamSkew => size_of::<StreamSkew>(),
+        Kind::CorrectionEvent => size_of::<CorrectionEvent>(),
+        Kind::RetargetStatus => size_of::<RetargetStatus>(),
+    }
+}

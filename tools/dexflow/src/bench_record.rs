@@ -77,6 +77,7 @@ fn run_graph(o: &Options, g: &CheckedGraph, record: bool) -> Result<RunResult> {
         node_exe: o.node_exe.clone(),
         verbose: false,
         exclude: Default::default(),
+        bench: false,
     };
     let name = g.spec.graph.clone();
     let g2 = g.clone();

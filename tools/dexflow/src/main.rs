@@ -1,5 +1,6 @@
 //! `dexflow`: check, run and inspect dataflow graphs.
 
+mod bench_graph;
 mod bench_ik;
 mod bench_policy;
 mod bench_record;
@@ -82,10 +83,14 @@ enum Cmd {
         #[arg(long)]
         summary: bool,
     },
-    /// Benchmarks.
+    /// Benchmark a graph (`dexflow bench GRAPH`), compare two runs (`--compare A.json B.json`),
+    /// or run one of the component benchmarks below.
+    #[command(args_conflicts_with_subcommands = true)]
     Bench {
         #[command(subcommand)]
-        what: BenchCmd,
+        what: Option<BenchCmd>,
+        #[command(flatten)]
+        graph: BenchGraphArgs,
     },
     /// Inspect and repair MCAP recordings.
     Mcap {
@@ -167,6 +172,46 @@ enum SchemaCmd {
         #[arg(long)]
         write: Option<PathBuf>,
     },
+}
+
+/// `dexflow bench GRAPH`: latency, jitter, misses and drops of a running graph.
+#[derive(clap::Args)]
+struct BenchGraphArgs {
+    /// The graph to run and measure.
+    #[arg(required_unless_present = "compare")]
+    graph: Option<PathBuf>,
+    /// Length of the measured window (after the warm-up).
+    #[arg(long = "for", value_parser = parse_duration, default_value = "30s")]
+    duration: Duration,
+    /// Warm-up before the window (nodes start, models load, queues settle).
+    #[arg(long, value_parser = parse_duration, default_value = "3s")]
+    warmup: Duration,
+    /// Load beside the graph: one busy loop per CPU, memory streaming and page faults, or disk
+    /// writes with fsync.
+    #[arg(long, value_enum)]
+    stress: Option<bench_graph::stress::Kind>,
+    /// `on`: SCHED_FIFO and locked memory for every node; `off`: the graph's `rt:` settings
+    /// removed (default: as the graph file says).
+    #[arg(long, value_enum)]
+    rt: Option<bench_graph::run::RtMode>,
+    /// Do not run the graph's recorder.
+    #[arg(long)]
+    no_record: bool,
+    /// Keep the recording (written next to the JSON report).
+    #[arg(long)]
+    keep_recording: bool,
+    /// Samples per transport baseline case (0: no baselines).
+    #[arg(long, default_value_t = 500)]
+    baseline_samples: usize,
+    /// The JSON report (default: target/bench/<graph>-<time>.json).
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// The SVG report (default: the JSON report's path with .svg).
+    #[arg(long)]
+    svg: Option<PathBuf>,
+    /// Show two JSON reports side by side instead of running anything.
+    #[arg(long, num_args = 2, value_names = ["A.json", "B.json"], conflicts_with = "graph")]
+    compare: Option<Vec<PathBuf>>,
 }
 
 #[derive(Subcommand)]
@@ -328,6 +373,7 @@ fn replay(
         node_exe: std::env::current_exe().context("cannot find the dexflow executable")?,
         verbose: true,
         exclude: replaced.clone(),
+        bench: false,
     };
     let graph_name = g.spec.graph.clone();
     let expected = g.nodes.len() - replaced.len() + usize::from(g.spec.record.is_some());
@@ -435,7 +481,65 @@ fn load_checked(file: &Path) -> Result<graph::CheckedGraph, usize> {
     })
 }
 
+fn bench_graph_cmd(a: BenchGraphArgs) -> Result<ExitCode> {
+    if let Some(files) = a.compare {
+        let (Some(fa), Some(fb)) = (files.first(), files.get(1)) else {
+            bail!("--compare takes two JSON reports");
+        };
+        let ra = bench_graph::compare::load(fa)?;
+        let rb = bench_graph::compare::load(fb)?;
+        let mut out = std::io::stdout().lock();
+        let r = bench_graph::compare::compare(
+            &ra,
+            &rb,
+            &fa.display().to_string(),
+            &fb.display().to_string(),
+            &mut out,
+        );
+        // A reader that stops early (`| head`) is not an error.
+        match r {
+            Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => return Err(e.into()),
+            _ => return Ok(ExitCode::SUCCESS),
+        }
+    }
+    let Some(file) = a.graph else {
+        bail!("name a graph file, or --compare A.json B.json");
+    };
+    let Ok(g) = load_checked(&file) else {
+        bail!("`{}` has errors; nothing was started", file.display());
+    };
+    let (stamp, _) = dexflow_runtime::record::recorder::utc_now();
+    let json = a
+        .json
+        .unwrap_or_else(|| PathBuf::from(format!("target/bench/{}-{stamp}.json", g.spec.graph)));
+    let svg = a.svg.unwrap_or_else(|| json.with_extension("svg"));
+    let opts = bench_graph::run::Options {
+        graph: g,
+        graph_file: file,
+        duration: a.duration,
+        warmup: a.warmup,
+        stress: a.stress,
+        rt: a.rt,
+        record: !a.no_record,
+        keep_recording: a.keep_recording,
+        baseline_samples: a.baseline_samples,
+        json: json.clone(),
+        svg: svg.clone(),
+        exe: std::env::current_exe().context("cannot find the dexflow executable")?,
+    };
+    let report = bench_graph::run::run(opts)?;
+    bench_graph::run::print_summary(&report, &json, &svg);
+    Ok(ExitCode::SUCCESS)
+}
+
 fn main() -> ExitCode {
+    // The benchmark starts this executable again as its helper processes.
+    if let Ok(case) = std::env::var(bench_graph::baseline::RECEIVER_ENV) {
+        return bench_graph::baseline::receiver_main(&case);
+    }
+    if let Ok(spec) = std::env::var(bench_graph::stress::WORKER_ENV) {
+        return bench_graph::stress::worker_main(&spec);
+    }
     let cli = Cli::parse();
     dexflow_runtime::node_main::quiet_iceoryx();
     let inspects = matches!(
@@ -503,6 +607,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 node_exe: std::env::current_exe().context("cannot find the dexflow executable")?,
                 verbose: true,
                 exclude: Default::default(),
+                bench: false,
             };
             let s = dexflow_runtime::supervisor::run(&g, &opts)?;
             if summary {
@@ -529,15 +634,17 @@ fn run(cli: Cli) -> Result<ExitCode> {
             record,
             summary,
         ),
+        Cmd::Bench { what: None, graph } => bench_graph_cmd(graph),
         Cmd::Bench {
             what:
-                BenchCmd::Record {
+                Some(BenchCmd::Record {
                     graph,
                     duration,
                     dir,
                     loop_node,
                     keep,
-                },
+                }),
+            ..
         } => {
             let Ok(g) = load_checked(&graph) else {
                 bail!("`{}` has errors", graph.display());
@@ -554,13 +661,14 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
         Cmd::Bench {
             what:
-                BenchCmd::Ik {
+                Some(BenchCmd::Ik {
                     poses,
                     seed,
                     no_pybullet,
                     python,
                     json,
-                },
+                }),
+            ..
         } => {
             bench_ik::run(bench_ik::Options {
                 poses,
@@ -573,14 +681,15 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
         Cmd::Bench {
             what:
-                BenchCmd::Policy {
+                Some(BenchCmd::Policy {
                     models,
                     queries,
                     duration,
                     no_onnxruntime,
                     python,
                     json,
-                },
+                }),
+            ..
         } => {
             let models = if models.is_empty() {
                 vec![
