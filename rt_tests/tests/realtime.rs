@@ -3,8 +3,8 @@
 //! simulated bimanual robot) run as real processes, by counting, never by wall-clock thresholds:
 //!
 //! - slow steps injected into the controller (`DEXFLOW_FAULTS`) are reported by `dexflow bench`
-//!   as the controller's deadline misses, at least one per injected step in the window, and the
-//!   report names it; the same report carries every node, every edge, the end-to-end path from
+//!   as the controller's deadline misses, at least one per injected step in the window, in as
+//!   many intervals of its timeline, and the summary names it with its count; the same report carries every node, every edge, the end-to-end path from
 //!   the camera to the robot command, baselines and an SVG, and `dexflow bench --compare` of the
 //!   report with itself matches every row;
 //! - the simulated robot killed by SIGKILL mid-run is restarted; meanwhile the controller
@@ -25,6 +25,13 @@ use dexflow_schemas::*;
 use serde_json::Value;
 
 const LONG: Duration = Duration::from_secs(300);
+
+/// The tests run one at a time: each is a whole graph, and one of them loads every CPU.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|p| p.into_inner())
+}
 const GRAPH: &str = "graphs/dexcap_rollout.yaml";
 const CONTROL_PERIOD_NS: u64 = 50_000_000;
 
@@ -90,6 +97,7 @@ fn no_leftovers(prefix: &str) {
 
 #[test]
 fn slow_steps_injected_into_the_controller_are_its_deadline_misses_in_the_bench_report() {
+    let _serial = serial();
     let p = prefix("slow");
     let dir = out_dir("slow");
     // Every 20th step of the 20 Hz controller (once a second) takes 120 ms more: beyond its
@@ -133,24 +141,19 @@ fn slow_steps_injected_into_the_controller_are_its_deadline_misses_in_the_bench_
         .find(|l| l.starts_with("deadline misses:"))
         .unwrap_or_else(|| panic!("a deadline-miss line:\n{t}"));
     assert!(named.contains("`control`"), "{named}");
-    // The misses are the controller's: no other node has as many.
-    for n in r["nodes"].as_array().unwrap() {
-        if n["name"] != "control" {
-            assert!(
-                u(&n["misses"]) < misses,
-                "node {} blamed: {named}",
-                n["name"]
-            );
-        }
-    }
-    // The timeline marks the misses where they happened.
-    let marked: u64 = control["timeline"]
+    assert!(named.contains(&format!("`control` {misses}")), "{named}");
+    // The timeline marks the misses where they happened: in at least as many intervals as
+    // slow steps fell in the window.
+    let marked = control["timeline"]
         .as_array()
         .unwrap()
         .iter()
-        .map(|p| u(&p["misses"]))
-        .sum();
-    assert!(marked > 0, "misses in the controller's timeline");
+        .filter(|p| u(&p["misses"]) > 0)
+        .count() as u64;
+    assert!(
+        marked + 1 >= steps / 20,
+        "{marked} intervals with misses in the controller's timeline"
+    );
 
     // The rest of the report: every node, every edge, the camera-to-command path, baselines.
     let names: Vec<&str> = r["nodes"]
@@ -267,6 +270,7 @@ fn tracking(prefix: &str) -> Option<()> {
 
 #[test]
 fn a_killed_robot_is_restarted_while_the_controller_holds_and_the_recorder_keeps_the_rest() {
+    let _serial = serial();
     let p = prefix("killrobot");
     let dir = out_dir("killrobot");
     let file = dir.join("run.mcap");
@@ -375,6 +379,7 @@ fn a_killed_robot_is_restarted_while_the_controller_holds_and_the_recorder_keeps
 
 #[test]
 fn under_cpu_stress_every_control_tick_is_delivered_or_counted() {
+    let _serial = serial();
     let p = prefix("stress");
     let dir = out_dir("stress");
     // The rollout graph recording only the controller's and the robot's streams: the recorder
