@@ -141,7 +141,14 @@ fn slow_steps_injected_into_the_controller_are_its_deadline_misses_in_the_bench_
         .find(|l| l.starts_with("deadline misses:"))
         .unwrap_or_else(|| panic!("a deadline-miss line:\n{t}"));
     assert!(named.contains("`control`"), "{named}");
-    assert!(named.contains(&format!("`control` {misses}")), "{named}");
+    let expected = format!("`control` {misses}");
+    assert!(
+        named
+            .trim_start_matches("deadline misses: ")
+            .split(", ")
+            .any(|n| n == expected),
+        "{named}"
+    );
     // The timeline marks the misses where they happened: in at least as many intervals as
     // slow steps fell in the window.
     let marked = control["timeline"]

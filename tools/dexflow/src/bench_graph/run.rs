@@ -203,8 +203,8 @@ impl Snapshot {
 /// carried it since, so that a sample at a path's end is attributed to the chain of nodes its
 /// oldest data actually went through (not merely a chain the graph allows).
 struct Tracer {
-    /// Capture stamp -> the node that published it as a sample's own origin.
-    sources: HashMap<u64, usize>,
+    /// Capture stamp -> the node that first published it as a sample's own origin, and when.
+    sources: HashMap<u64, (usize, u64)>,
     /// Per stream: origin stamps it carried recently.
     carried: Vec<std::collections::HashSet<u64>>,
     /// `(stamp, stream)` in arrival order, for forgetting; `usize::MAX`: a source entry.
@@ -230,12 +230,21 @@ impl Tracer {
     fn note(&mut self, stream: usize, h: &Header) {
         let o = h.origin();
         // The first node to publish a stamp as its own origin captured it; a node passing a
-        // sample on unchanged (a request that is a state) publishes the same stamp later.
-        if o == h.capture_ns
-            && let std::collections::hash_map::Entry::Vacant(e) = self.sources.entry(o)
-        {
-            e.insert(self.producer[stream]);
-            self.order.push_back((o, usize::MAX));
+        // sample on unchanged (a request that is a state) publishes the same stamp later, though
+        // the benchmark may read it first.
+        if o == h.capture_ns {
+            let node = self.producer[stream];
+            match self.sources.entry(o) {
+                std::collections::hash_map::Entry::Vacant(e) => {
+                    e.insert((node, h.publish_ns));
+                    self.order.push_back((o, usize::MAX));
+                }
+                std::collections::hash_map::Entry::Occupied(mut e) => {
+                    if h.publish_ns < e.get().1 {
+                        e.insert((node, h.publish_ns));
+                    }
+                }
+            }
         }
         if self.carried[stream].insert(o) {
             self.order.push_back((o, stream));
@@ -261,22 +270,52 @@ impl Tracer {
     /// each node, back along the input stream that carried the stamp, until the node that
     /// captured it. `None` when the chain cannot be followed (the benchmark missed a stamp).
     fn trace(&self, stream: usize, origin: u64) -> Option<Vec<usize>> {
-        let source = *self.sources.get(&origin)?;
-        let mut at = self.producer[stream];
-        let mut nodes = vec![at];
-        while at != source {
-            let from = self.inputs_of[at]
-                .iter()
-                .copied()
-                .find(|&s| self.carried[s].contains(&origin))?;
-            at = self.producer[from];
-            if nodes.contains(&at) {
-                return None;
+        let (source, _) = *self.sources.get(&origin)?;
+        // Breadth first, back along every input that carried the stamp: the shortest chain,
+        // the same one every time (inputs in port order), never through a node twice.
+        let start = self.producer[stream];
+        let mut back: HashMap<usize, usize> = HashMap::new();
+        let mut queue = VecDeque::from([start]);
+        let mut seen = std::collections::HashSet::from([start]);
+        while let Some(at) = queue.pop_front() {
+            if at == source {
+                let mut nodes = vec![at];
+                let mut n = at;
+                while let Some(&next) = back.get(&n) {
+                    nodes.push(next);
+                    n = next;
+                }
+                return Some(nodes);
             }
-            nodes.push(at);
+            for &s in &self.inputs_of[at] {
+                let from = self.producer[s];
+                if self.carried[s].contains(&origin) && seen.insert(from) {
+                    back.insert(from, at);
+                    queue.push_back(from);
+                }
+            }
         }
-        nodes.reverse();
-        Some(nodes)
+        None
+    }
+}
+
+/// Traces path-end samples `(stream, header)` into `paths`, counting those that cannot be.
+fn trace_all(
+    tracer: &Tracer,
+    samples: &[(usize, Header)],
+    paths: &mut BTreeMap<(Vec<usize>, usize), Histogram>,
+    unattributed: &mut u64,
+) {
+    for (si, h) in samples {
+        match tracer.trace(*si, h.origin()) {
+            // A node's own capture is not a path.
+            Some(chain) if chain.len() < 2 => {}
+            Some(chain) => paths
+                .entry((chain, *si))
+                .or_default()
+                .record(h.publish_ns.saturating_sub(h.origin())),
+            None => *unattributed += 1,
+        }
     }
 }
 
@@ -321,7 +360,10 @@ impl NodeWatch {
             return;
         }
         if !self.began {
-            if snap.t_ns >= w0 {
+            if snap.t_ns >= w1 {
+                // Its first snapshot in the window came after the window: nothing to report.
+                self.done = true;
+            } else if snap.t_ns >= w0 {
                 self.began = true;
                 self.base = Some(snap);
             }
@@ -336,6 +378,11 @@ impl NodeWatch {
                 self.parts.push(l.since(self.base.as_ref()));
             }
             self.base = None;
+            if snap.t_ns >= w1 {
+                // The new process started after the window: none of it counts.
+                self.done = true;
+                return;
+            }
         }
         self.timeline.push(TimelinePoint {
             t_s: snap.t_ns.saturating_sub(w0) as f64 / 1e9,
@@ -351,8 +398,12 @@ impl NodeWatch {
 
     /// The node's figures over the window, every process of it summed.
     fn window(&self) -> Option<Snapshot> {
-        let mut total = self.latest.as_ref()?.since(self.base.as_ref());
-        for p in &self.parts {
+        let mut parts = self.parts.iter();
+        let mut total = match &self.latest {
+            Some(l) => l.since(self.base.as_ref()),
+            None => parts.next()?.clone(),
+        };
+        for p in parts {
             total.add(p);
         }
         Some(total)
@@ -410,6 +461,17 @@ impl RssSampler {
             .take()
             .and_then(|t| t.join().ok())
             .unwrap_or_default()
+    }
+}
+
+impl Drop for RssSampler {
+    // On an error path too: its requests open iceoryx2 nodes, which must be gone before the
+    // domain's counter is looked at.
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
     }
 }
 
@@ -572,10 +634,15 @@ pub fn run(mut o: Options) -> Result<Report> {
         sizes.dedup();
         // Let the graph's processes finish exiting before the baselines use the CPUs.
         std::thread::sleep(Duration::from_millis(300));
-        baselines = super::baseline::measure(&o.exe, &sizes, o.baseline_samples, &mut |l| {
+        match super::baseline::measure(&o.exe, &sizes, o.baseline_samples, &mut |l| {
             progress(&format!("bench: baseline {l}"));
-        })
-        .context("transport baselines")?;
+        }) {
+            Ok(b) => baselines = b,
+            // The graph's figures are worth keeping without them.
+            Err(e) => m
+                .notes
+                .push(format!("the transport baselines failed: {e:#}")),
+        }
         end_progress();
     }
     m.stress = None;
@@ -641,7 +708,7 @@ fn wait_running(
         }
         let running = control::request(graph, command::LIST, "", Duration::from_millis(500))
             .map(|r| {
-                r.nodes[..r.count as usize]
+                r.nodes[..(r.count as usize).min(r.nodes.len())]
                     .iter()
                     .filter(|n| n.state == supervised_state::RUNNING)
                     .count()
@@ -768,6 +835,7 @@ fn measure(
         .collect();
     let mut tracer = Tracer::new(inputs_of, streams.iter().map(|s| s.node).collect());
     let mut batch: Vec<(usize, Header)> = Vec::new();
+    let mut pending: Vec<(usize, Header)> = Vec::new();
     let mut paths: BTreeMap<(Vec<usize>, usize), Histogram> = BTreeMap::new();
     let mut unattributed = 0u64;
     let warm_until = Instant::now() + o.warmup;
@@ -828,21 +896,12 @@ fn measure(
         for (si, h) in &batch {
             tracer.note(*si, h);
         }
+        // The path ends of the previous poll, traced now that this poll's samples are noted
+        // too: an upstream sample the benchmark read late is known by then.
+        trace_all(&tracer, &pending, &mut paths, &mut unattributed);
+        pending.clear();
         if measuring {
-            for (si, h) in &batch {
-                if !streams[*si].path_end {
-                    continue;
-                }
-                match tracer.trace(*si, h.origin()) {
-                    // A node's own capture is not a path.
-                    Some(chain) if chain.len() < 2 => {}
-                    Some(chain) => paths
-                        .entry((chain, *si))
-                        .or_default()
-                        .record(h.publish_ns.saturating_sub(h.origin())),
-                    None => unattributed += 1,
-                }
-            }
+            pending.extend(batch.iter().filter(|(si, _)| streams[*si].path_end));
         }
         // Forget origin stamps too old to be any sample's origin still.
         tracer.forget_before(now_ns().saturating_sub(ORIGIN_MEMORY_NS));
@@ -875,6 +934,18 @@ fn measure(
         std::thread::sleep(POLL);
     }
     let measured_ns = window.map_or(0, |(t0, _, _)| t0.elapsed().as_nanos() as u64);
+    // What arrived meanwhile can still name the last path ends' sources.
+    for (si, s) in streams.iter_mut().enumerate() {
+        while let Ok(true) = s.port.receive_one() {
+            if let Some(raw) = s.port.held() {
+                // SAFETY: the sample is held by the port until `release`.
+                let h = unsafe { *raw.header };
+                tracer.note(si, &h);
+            }
+            s.port.release();
+        }
+    }
+    trace_all(&tracer, &pending, &mut paths, &mut unattributed);
     // Each node's figures end at its first snapshot after the window: wait for those (nodes
     // publish every 0.5 s, idle input-triggered ones at their housekeeping).
     let until = Instant::now() + Duration::from_millis(1500);
@@ -914,7 +985,10 @@ fn build_report(
 ) -> Report {
     let mut notes = std::mem::take(&mut m.notes);
     if m.interrupted {
-        notes.push("the run was interrupted before the end of its window".to_owned());
+        notes.push(
+            "the run was interrupted before the end of its window (and the baselines skipped)"
+                .to_owned(),
+        );
     }
     if o.stress.is_some() && !baselines.is_empty() {
         notes.push("the baselines ran under the same stress as the graph".to_owned());
@@ -936,7 +1010,7 @@ fn build_report(
         let restarts = summary.restarts.get(&n.id).copied().unwrap_or(0);
         if restarts > 0 {
             notes.push(format!(
-                "node `{}` was restarted {restarts} times; its window figures add up its processes' parts of the window",
+                "node `{}` was restarted {restarts} times in the run; within the window, each process's part up to its last snapshot counts",
                 n.id
             ));
         }
@@ -1307,11 +1381,29 @@ mod tests {
     #[test]
     fn a_stamp_passed_on_unchanged_keeps_its_first_publisher_as_its_source() {
         let mut t = tracer();
-        // The robot's state, then the controller passing the same state on (a request): both
-        // with origin == capture. The robot captured it.
+        // The controller passing the robot's state on (a request), read by the benchmark before
+        // the state itself: both with origin == capture, the state published first. The robot
+        // captured it.
+        let mut passed = header(0, 150, 150);
+        passed.publish_ns = 180;
+        t.note(4, &passed);
+        t.note(3, &header(0, 150, 150));
+        assert_eq!(t.trace(4, 150), Some(vec![3, 4]));
+    }
+
+    #[test]
+    fn a_stamp_that_reached_a_node_twice_is_traced_along_the_shorter_way() {
+        // Node 2 (policy) reads the robot's state (stream 3) directly and as a request passed
+        // on by node 4 (stream 4), which reads the state too; the request comes first in port
+        // order. The chain is the direct one.
+        let mut t = Tracer::new(
+            vec![vec![], vec![], vec![4, 3], vec![], vec![3]],
+            vec![0, 1, 2, 3, 4],
+        );
         t.note(3, &header(0, 150, 150));
         t.note(4, &header(0, 150, 150));
-        assert_eq!(t.trace(4, 150), Some(vec![3, 4]));
+        t.note(2, &header(0, 170, 150));
+        assert_eq!(t.trace(2, 150), Some(vec![3, 2]));
     }
 
     fn snapshot(pid: u32, t_ns: u64, steps: u64, misses: u64, step_ns: &[u64]) -> Snapshot {
@@ -1372,7 +1464,25 @@ mod tests {
         assert_eq!(total.step.max(), 9);
         let steps: Vec<u64> = w.timeline.iter().map(|p| p.steps).collect();
         assert_eq!(steps, [30, 10, 30]);
-        drop(w);
+
+        // A process that starts only after the window's end adds nothing; neither does a node
+        // whose first snapshot in the window comes after its end.
+        w.sub = open_histograms_service(&node, "watch-test", &format!("m{}", std::process::id()))
+            .unwrap()
+            .subscriber_builder()
+            .create()
+            .unwrap();
+        let mut late = NodeWatch::new("m".into(), w.sub);
+        late.take(snapshot(1, 12, 60, 2, &[1; 60]), window);
+        late.take(snapshot(1, 40, 90, 5, &[1; 90]), window);
+        late.take(snapshot(2, 120, 500, 50, &[9; 500]), window);
+        let total = late.window().unwrap();
+        assert_eq!((total.steps, total.misses, total.step.count()), (30, 3, 30));
+        let sub = late.sub;
+        let mut stuck = NodeWatch::new("s".into(), sub);
+        stuck.take(snapshot(1, 150, 10, 0, &[1; 10]), window);
+        assert!(stuck.window().is_none());
+        drop(stuck);
         drop(node);
         dexflow_runtime::node_main::remove_domain_counter_if_unused(&config);
     }
