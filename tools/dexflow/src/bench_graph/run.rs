@@ -1330,9 +1330,13 @@ pub fn print_summary(r: &Report, json: &Path, svg: &Path) {
     }
     let edge_drops: u64 = r.edges.iter().map(|e| e.dropped).sum();
     let recorder_drops: u64 = r.recorder_drops.iter().map(|(_, d)| d).sum();
-    println!(
-        "drops: {edge_drops} on queued inputs in the window, {recorder_drops} by the recorder over the run"
-    );
+    if r.settings.record {
+        println!(
+            "drops: {edge_drops} on queued inputs in the window, {recorder_drops} by the recorder over the run"
+        );
+    } else {
+        println!("drops: {edge_drops} on queued inputs in the window (no recorder in this run)");
+    }
     for n in &r.notes {
         println!("note: {n}");
     }
