@@ -131,6 +131,20 @@ pub struct Tick {
     pub skipped: u64,
 }
 
+/// The position of a [`Periodic`] schedule, as handed to a hot-swap replacement.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SchedulePhase {
+    /// Deadline of tick 0.
+    pub start_ns: u64,
+    /// Period numerator, ns.
+    pub period_num: u64,
+    /// Period denominator.
+    pub period_den: u64,
+    /// The next tick to run.
+    pub next_index: u64,
+}
+
 /// A fixed-rate schedule of absolute deadlines `start + k * period`.
 ///
 /// The period is held as an exact fraction of nanoseconds, `period_num / period_den`, and each
@@ -224,6 +238,41 @@ impl Periodic {
     /// The deadline of tick 0.
     pub fn start_ns(&self) -> u64 {
         self.start_ns
+    }
+
+    /// Where the schedule is: enough for a replacement node to continue on the same grid
+    /// ([`Periodic::resume`]).
+    pub fn phase(&self) -> SchedulePhase {
+        SchedulePhase {
+            start_ns: self.start_ns,
+            period_num: self.period_num,
+            period_den: self.period_den,
+            next_index: self.next_index,
+        }
+    }
+
+    /// The schedule a [`Periodic::phase`] describes, continuing at its next tick.
+    ///
+    /// # Example
+    /// ```
+    /// use dexflow_runtime::clock::Periodic;
+    /// let mut old = Periodic::from_rate(1_000, 20.0).unwrap();
+    /// old.advance(1_000);
+    /// old.advance(50_001_000);
+    /// let new = Periodic::resume(old.phase()).unwrap();
+    /// assert_eq!(new.next_deadline(), old.next_deadline());
+    /// assert_eq!(new.next_deadline(), 100_001_000);
+    /// ```
+    pub fn resume(phase: SchedulePhase) -> Result<Self, PeriodError> {
+        if phase.period_num == 0 || phase.period_den == 0 || phase.period_num < phase.period_den {
+            return Err(PeriodError::ZeroPeriod);
+        }
+        Ok(Self {
+            start_ns: phase.start_ns,
+            period_num: phase.period_num,
+            period_den: phase.period_den,
+            next_index: phase.next_index,
+        })
     }
 
     /// The period in nanoseconds as a float, for display; deadlines use the exact fraction.

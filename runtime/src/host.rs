@@ -238,6 +238,10 @@ pub struct Host<S: Transport, O: Operator> {
     next_hist_ns: u64,
     /// Slow steps injected by [`FAULTS_ENV`].
     faults: Option<SlowSteps>,
+    /// Output names, in the order of `outputs`.
+    output_names: Vec<String>,
+    /// The schedule phase a hot swap handed over, used by the next periodic run.
+    resume: Option<crate::clock::SchedulePhase>,
 }
 
 impl<S: Transport, O: Operator> core::fmt::Debug for Host<S, O> {
@@ -383,6 +387,7 @@ where
             });
         }
         let mut outputs = Vec::new();
+        let output_names: Vec<String> = decl.outputs.iter().map(|d| d.name.clone()).collect();
         for d in &decl.outputs {
             let edge = launch
                 .outputs
@@ -476,6 +481,8 @@ where
             hist_publisher,
             next_hist_ns: now,
             faults,
+            output_names,
+            resume: None,
         })
     }
 
@@ -757,7 +764,12 @@ where
     }
 
     fn run_periodic(&mut self, rate: f64, stop: &AtomicBool) -> Result<RunEnd, HostError> {
-        let mut schedule = Periodic::from_rate(now_ns(), rate).map_err(|e| HostError::Wiring {
+        let schedule = match self.resume.take() {
+            // A replacement continues on the grid of the node it replaced.
+            Some(phase) => Periodic::resume(phase),
+            None => Periodic::from_rate(now_ns(), rate),
+        };
+        let mut schedule = schedule.map_err(|e| HostError::Wiring {
             node: self.launch.node.clone(),
             message: e.to_string(),
         })?;
@@ -907,6 +919,91 @@ where
             self.housekeeping(now, false);
             core::hint::spin_loop();
         }
+    }
+
+    /// What a hot-swap replacement needs to continue this node after its last step: the
+    /// operator's frozen state, every output's next sequence number, every input's consumed
+    /// position, the step count, and `schedule` (the phase of a periodic node's schedule).
+    pub fn hand_over(
+        &self,
+        schedule: Option<crate::clock::SchedulePhase>,
+    ) -> Result<crate::swap::HandoverBody, crate::swap::HandoverError> {
+        let state = serde_json::to_value(self.operator.freeze())
+            .map_err(|e| crate::swap::HandoverError::State(e.to_string()))?;
+        Ok(crate::swap::HandoverBody {
+            kind: O::KIND.to_owned(),
+            state_version: O::STATE_VERSION,
+            steps: self.steps,
+            outputs: self
+                .output_names
+                .iter()
+                .zip(&self.outputs)
+                .map(|(n, o)| (n.clone(), o.seq.get()))
+                .collect(),
+            inputs: self
+                .info
+                .iter()
+                .zip(&self.inputs)
+                .map(|(i, s)| {
+                    (
+                        i.name.clone(),
+                        crate::swap::InputMark {
+                            last_seq: s.last_seq.get(),
+                            last_rx_ns: s.last_rx_ns.get(),
+                        },
+                    )
+                })
+                .collect(),
+            schedule,
+            state,
+        })
+    }
+
+    /// Continues the node `body` describes (see [`Host::hand_over`]): thaws the state (the
+    /// operator's default state with `cold`), continues every output's sequence numbers and
+    /// every input's position, and the schedule. Refused, changing nothing, when the outputs
+    /// differ, when the state versions differ without `cold`, or when the state does not fit.
+    pub fn take_over(
+        &mut self,
+        body: crate::swap::HandoverBody,
+        cold: bool,
+    ) -> Result<(), crate::swap::HandoverError> {
+        use crate::swap::HandoverError;
+        let theirs: Vec<String> = body.outputs.keys().cloned().collect();
+        let mut ours = self.output_names.clone();
+        ours.sort();
+        if ours != theirs {
+            return Err(HandoverError::Outputs {
+                old: theirs,
+                new: ours,
+            });
+        }
+        let state = if cold {
+            O::State::default()
+        } else {
+            if body.state_version != O::STATE_VERSION {
+                return Err(HandoverError::StateVersion {
+                    old_kind: body.kind,
+                    old: body.state_version,
+                    new_kind: O::KIND.to_owned(),
+                    new: O::STATE_VERSION,
+                });
+            }
+            serde_json::from_value(body.state).map_err(|e| HandoverError::State(e.to_string()))?
+        };
+        self.operator.thaw(state);
+        for (name, slot) in self.output_names.iter().zip(&self.outputs) {
+            slot.seq.set(body.outputs[name]);
+        }
+        for (info, slot) in self.info.iter().zip(&self.inputs) {
+            if let Some(m) = body.inputs.get(&info.name) {
+                slot.last_seq.set(m.last_seq);
+                slot.last_rx_ns.set(m.last_rx_ns);
+            }
+        }
+        self.steps = body.steps;
+        self.resume = body.schedule;
+        Ok(())
     }
 
     /// Names and figures of the inputs, for reports.

@@ -16,3 +16,4 @@ pub mod record;
 pub mod rt;
 pub mod stats;
 pub mod supervisor;
+pub mod swap;

@@ -4,11 +4,13 @@
 
 use std::collections::BTreeMap;
 
+use dexflow_runtime::clock::Periodic;
 use dexflow_runtime::graph::MissPolicy;
 use dexflow_runtime::host::{Host, HostError};
 use dexflow_runtime::launch::{InputLaunch, NodeLaunch};
 use dexflow_runtime::operator::*;
 use dexflow_runtime::port::{EdgeParams, PortError, Transport};
+use dexflow_runtime::swap::HandoverError;
 use dexflow_schemas::{
     FrameName, HandJoints, Message, Plain, Pose, SliceMessage, Stamped, ZeroCopySend,
 };
@@ -696,6 +698,158 @@ where
     );
 }
 
+// ---------------------------------------------------------------------------------------------
+// Hot swap inside a process: a node's replacement continues it exactly from `Host::hand_over` /
+// `Host::take_over` at a tick boundary. The consumer receives every sequence number once across
+// the swap, and the replacement's state (a counter) and step count continue the old node's; a
+// replacement with another `STATE_VERSION` or other outputs is refused; a cold start drops the
+// state and still continues the sequence numbers; a periodic schedule continues on its grid.
+
+/// Publishes one pose per step stamped with its counter, which survives a swap (capture stamp
+/// 1 + counter), and with `Ctx::tick` (origin stamp 1 + tick).
+struct Counter<const V: u32> {
+    out: Output<Pose>,
+    count: u64,
+}
+impl<const V: u32> Operator for Counter<V> {
+    const KIND: &'static str = "t.counter";
+    const STATE_VERSION: u32 = V;
+    type Config = Empty;
+    type State = u64;
+    fn new(_: Empty, p: &mut PortDecl) -> Result<Self, InitError> {
+        Ok(Self {
+            out: p.output("pose"),
+            count: 0,
+        })
+    }
+    fn step(&mut self, ctx: &mut Ctx<'_>) -> Result<Step, StepError> {
+        let mut m = Pose::zeroed();
+        m.frame_id = FrameName::new("world");
+        m.header.capture_ns = 1 + self.count;
+        m.header.origin_ns = 1 + ctx.tick();
+        self.count += 1;
+        ctx.send(&self.out, &m)?;
+        Ok(Step::Continue)
+    }
+    fn freeze(&self) -> u64 {
+        self.count
+    }
+    fn thaw(&mut self, count: u64) {
+        self.count = count;
+    }
+}
+
+/// The same kind with another output name.
+struct Renamed {
+    _out: Output<Pose>,
+}
+impl Operator for Renamed {
+    const KIND: &'static str = "t.counter";
+    const STATE_VERSION: u32 = 1;
+    type Config = Empty;
+    type State = u64;
+    fn new(_: Empty, p: &mut PortDecl) -> Result<Self, InitError> {
+        Ok(Self {
+            _out: p.output("other"),
+        })
+    }
+    fn step(&mut self, _: &mut Ctx<'_>) -> Result<Step, StepError> {
+        Ok(Step::Continue)
+    }
+}
+
+fn swap_continues_every_sequence_number_and_the_state<S: Transport>(tag: &str)
+where
+    Listener<S>: SynchronousMultiplexing,
+{
+    let g = format!("swap-{tag}");
+    let cfg = config(&g);
+    let svc = format!("dexflow/{g}/src/pose");
+    let src_launch = launch(&g, "src", &[], &[("pose", &svc, 0)]);
+    let mut sink =
+        Host::<S, Queued>::launch(launch(&g, "sink", &[("pose", &svc, None)], &[]), &cfg).unwrap();
+    let mut old = Host::<S, Counter<1>>::launch(src_launch.clone(), &cfg).unwrap();
+    let t = |k: u64| 1_000_000 + k * 50_000_000;
+    for k in 0..5 {
+        old.step_at(t(k)).unwrap();
+        sink.step_at(t(k) + 1_000).unwrap();
+    }
+    // Refused replacements (each beside the old node, on its services) change nothing, and the
+    // old node goes on.
+    let mut other = Host::<S, Counter<2>>::launch(src_launch.clone(), &cfg).unwrap();
+    let refused = other.take_over(old.hand_over(None).unwrap(), false);
+    assert!(
+        matches!(
+            refused,
+            Err(HandoverError::StateVersion { old: 1, new: 2, .. })
+        ),
+        "{refused:?}"
+    );
+    drop(other);
+    let renamed_svc = format!("dexflow/{g}/src/other");
+    let mut renamed =
+        Host::<S, Renamed>::launch(launch(&g, "src", &[], &[("other", &renamed_svc, 0)]), &cfg)
+            .unwrap();
+    let refused = renamed.take_over(old.hand_over(None).unwrap(), false);
+    let Err(HandoverError::Outputs { old: o, new: n }) = refused else {
+        panic!("{refused:?}");
+    };
+    assert_eq!((o, n), (vec!["pose".to_owned()], vec!["other".to_owned()]));
+    drop(renamed);
+    old.step_at(t(5)).unwrap();
+    // The replacement starts beside the old node, on the same service.
+    let mut new = Host::<S, Counter<1>>::launch(src_launch.clone(), &cfg).unwrap();
+    sink.step_at(t(5) + 1_000).unwrap();
+
+    // The swap at the boundary after step 5.
+    let body = old.hand_over(None).unwrap();
+    assert_eq!(
+        (body.steps, body.outputs["pose"], body.state.clone()),
+        (6, 6, 6.into())
+    );
+    new.take_over(body, false).unwrap();
+    drop(old);
+    for k in 6..12 {
+        new.step_at(t(k)).unwrap();
+        sink.step_at(t(k) + 1_000).unwrap();
+    }
+    let seen = &sink.operator().seen;
+    let expected: Vec<(u64, u64, u64)> = (0..12).map(|k| (k, 1 + k, 1 + k)).collect();
+    assert_eq!(
+        seen, &expected,
+        "every sequence number once, the counter and the tick continued"
+    );
+
+    // A cold start: the sequence numbers go on, the state starts afresh.
+    let mut cold = Host::<S, Counter<2>>::launch(src_launch, &cfg).unwrap();
+    cold.take_over(new.hand_over(None).unwrap(), true).unwrap();
+    drop(new);
+    cold.step_at(t(12)).unwrap();
+    sink.step_at(t(12) + 1_000).unwrap();
+    assert_eq!(sink.operator().seen.last(), Some(&(12, 1, 13)));
+}
+
+#[test]
+fn a_schedule_handed_over_continues_on_the_same_grid() {
+    let mut old = Periodic::from_rate(7_000, 20.0).unwrap();
+    for k in 0..4u64 {
+        old.advance(7_000 + k * 50_000_000);
+    }
+    let phase = old.phase();
+    let json = serde_json::to_string(&phase).unwrap();
+    let mut new = Periodic::resume(serde_json::from_str(&json).unwrap()).unwrap();
+    let mut old_ticks = Vec::new();
+    let mut new_ticks = Vec::new();
+    let mut reference = old.clone();
+    for k in 4..10u64 {
+        let now = 7_000 + k * 50_000_000;
+        old_ticks.push(reference.advance(now).scheduled_ns);
+        new_ticks.push(new.advance(now).scheduled_ns);
+    }
+    assert_eq!(new_ticks, old_ticks);
+    assert_eq!(new_ticks[0], 7_000 + 4 * 50_000_000);
+}
+
 macro_rules! both_backends {
     ($($name:ident),* $(,)?) => {
         mod ipc_backend {
@@ -717,4 +871,5 @@ both_backends!(
     wiring_and_config_errors,
     periodic_overruns_are_misses_and_skipped_ticks_are_counted,
     handles_of_another_declaration_are_refused,
+    swap_continues_every_sequence_number_and_the_state,
 );
