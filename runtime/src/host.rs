@@ -209,6 +209,17 @@ struct InputInfo {
     edge: Option<EdgeParams>,
 }
 
+/// An input's `(dropped, superseded)` samples. A latest-value input wants only the newest
+/// sample: what its small buffer overwrote was superseded, not lost. For a queued input every
+/// sequence gap is a real drop.
+fn losses(info: &InputInfo, slot: &InputSlot) -> (u64, u64) {
+    if slot.mode == InputMode::Queued {
+        (slot.dropped.get(), info.stats.superseded)
+    } else {
+        (0, info.stats.superseded + slot.dropped.get())
+    }
+}
+
 /// A node: an operator with its ports on service type `S`.
 pub struct Host<S: Transport, O: Operator> {
     node: Node<S>,
@@ -645,13 +656,7 @@ where
         for ((dst, info), slot) in s.inputs.iter_mut().zip(&self.info).zip(&self.inputs) {
             *dst = info.stats;
             dst.received = slot.received.get();
-            // A latest-value input wants only the newest sample: what its small buffer overwrote
-            // was superseded, not lost. For a queued input every gap is a real drop.
-            if slot.mode == InputMode::Queued {
-                dst.dropped = slot.dropped.get();
-            } else {
-                dst.superseded += slot.dropped.get();
-            }
+            (dst.dropped, dst.superseded) = losses(info, slot);
             dst.latency = LatencyFigures::of(&slot.latency.borrow());
         }
         s.reject_count = self.rejects.len().min(MAX_REPORTED_REJECTS) as u32;
@@ -715,12 +720,7 @@ where
             h.input_names[i] = FrameName::new(&info.name);
             h.input_received[i] = slot.received.get();
             h.input_misses[i] = info.stats.misses;
-            if slot.mode == InputMode::Queued {
-                h.input_dropped[i] = slot.dropped.get();
-                h.input_superseded[i] = info.stats.superseded;
-            } else {
-                h.input_superseded[i] = info.stats.superseded + slot.dropped.get();
-            }
+            (h.input_dropped[i], h.input_superseded[i]) = losses(info, slot);
             slot.latency.borrow().write_to(&mut h.inputs[i]);
         }
         // SAFETY: initialised above.

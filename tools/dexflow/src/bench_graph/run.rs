@@ -299,6 +299,34 @@ impl Tracer {
     }
 }
 
+/// Takes every stream's new samples into `batch` as `(stream, header)`, in publishing order,
+/// counting them (and the benchmark's own misses) when `measuring`.
+fn drain(streams: &mut [StreamWatch], measuring: bool, batch: &mut Vec<(usize, Header)>) {
+    batch.clear();
+    for (si, s) in streams.iter_mut().enumerate() {
+        while let Ok(true) = s.port.receive_one() {
+            let Some(raw) = s.port.held() else { break };
+            // SAFETY: the sample is held by the port until `release`.
+            let h = unsafe { *raw.header };
+            if let Some(last) = s.last_seq
+                && h.seq > last + 1
+                && measuring
+            {
+                s.missed += h.seq - last - 1;
+            }
+            s.last_seq = Some(h.seq);
+            s.bytes = s.bytes.max(shm::payload_bytes(s.kind, &raw) as u64);
+            s.port.release();
+            if measuring {
+                s.samples += 1;
+                s.origin_age.record(h.publish_ns.saturating_sub(h.origin()));
+            }
+            batch.push((si, h));
+        }
+    }
+    batch.sort_by_key(|(_, h)| h.publish_ns);
+}
+
 /// Traces path-end samples `(stream, header)` into `paths`, counting those that cannot be.
 fn trace_all(
     tracer: &Tracer,
@@ -870,29 +898,7 @@ fn measure(
         // a path's end may arrive in the same poll as the upstream sample that carried its
         // origin, and a node passing a sample on unchanged publishes its stamps after their
         // source.
-        batch.clear();
-        for (si, s) in streams.iter_mut().enumerate() {
-            while let Ok(true) = s.port.receive_one() {
-                let Some(raw) = s.port.held() else { break };
-                // SAFETY: the sample is held by the port until `release`.
-                let h = unsafe { *raw.header };
-                if let Some(last) = s.last_seq
-                    && h.seq > last + 1
-                    && measuring
-                {
-                    s.missed += h.seq - last - 1;
-                }
-                s.last_seq = Some(h.seq);
-                s.bytes = s.bytes.max(shm::payload_bytes(s.kind, &raw) as u64);
-                s.port.release();
-                if measuring {
-                    s.samples += 1;
-                    s.origin_age.record(h.publish_ns.saturating_sub(h.origin()));
-                }
-                batch.push((si, h));
-            }
-        }
-        batch.sort_by_key(|(_, h)| h.publish_ns);
+        drain(&mut streams, measuring, &mut batch);
         for (si, h) in &batch {
             tracer.note(*si, h);
         }
@@ -935,15 +941,9 @@ fn measure(
     }
     let measured_ns = window.map_or(0, |(t0, _, _)| t0.elapsed().as_nanos() as u64);
     // What arrived meanwhile can still name the last path ends' sources.
-    for (si, s) in streams.iter_mut().enumerate() {
-        while let Ok(true) = s.port.receive_one() {
-            if let Some(raw) = s.port.held() {
-                // SAFETY: the sample is held by the port until `release`.
-                let h = unsafe { *raw.header };
-                tracer.note(si, &h);
-            }
-            s.port.release();
-        }
+    drain(&mut streams, false, &mut batch);
+    for (si, h) in &batch {
+        tracer.note(*si, h);
     }
     trace_all(&tracer, &pending, &mut paths, &mut unattributed);
     // Each node's figures end at its first snapshot after the window: wait for those (nodes
