@@ -34,6 +34,18 @@
 //! pose before the first sample) and is flagged `INVALID_TARGET`; until each side has had one
 //! valid sample the command's mode is `HOLD`. Targets out of reach give the closest pose,
 //! flagged; the joints never leave the limits.
+//!
+//! ## Hot swap
+//!
+//! [`RetargetState`] carries per side what the node keeps from step to step: the last hand and
+//! arm joints (the warm starts and the held command), whether each side has had a valid sample,
+//! the stamp of the last glove frame solved (for the motion bound) and that solve's worst
+//! fingertip error (for the re-solve rule). A replacement, even with another config, starts its IK
+//! from the last solution and holds those joints, so the command neither jumps nor goes back to
+//! `HOLD`. The last samples themselves are not carried: until a side's next sample arrives the
+//! replacement holds that side's last joints (a periodic node flags it `INVALID_TARGET`
+//! meanwhile), and a glove frame it receives again (the last one, delivered once more to its new
+//! subscription) is solved again, warm-started from the last joints and within the motion bound.
 
 use std::time::Instant;
 
@@ -301,6 +313,36 @@ pub fn leap_rest(side: HandSide) -> [f64; 16] {
     rest
 }
 
+/// What one side of [`Retarget`] hands its replacement (see [`RetargetState`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RetargetSideState {
+    /// The hand joints last commanded (the last solution; the rest pose before the first), LEAP
+    /// motor order, rad.
+    pub hand_q: [f64; 16],
+    /// The arm joints last commanded (the ready posture before the first solution), rad.
+    pub arm_q: [f64; 7],
+    /// Whether the hand has had a valid glove frame.
+    pub hand_valid_once: bool,
+    /// Whether the arm has had a valid wrist pose.
+    pub arm_valid_once: bool,
+    /// Capture stamp of the last glove frame solved, ns (0 before the first).
+    pub last_hand_ns: u64,
+    /// The largest fingertip error of that solve, mm (0 before the first).
+    pub last_worst_mm: f64,
+}
+
+/// What [`Retarget`] hands its replacement on hot swap ([`Operator::freeze`]). A side left `None`
+/// (the default: a cold start) starts afresh.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RetargetState {
+    /// The left side.
+    pub left: Option<RetargetSideState>,
+    /// The right side.
+    pub right: Option<RetargetSideState>,
+}
+
 #[derive(Debug)]
 struct SideState {
     mapping: SideMapping,
@@ -378,10 +420,68 @@ fn arm_flags(s: &ArmSolution) -> u32 {
     }
 }
 
+impl Retarget {
+    /// Keeps every side's held joints within the limits of the models the IK was set up with
+    /// (thawed joints come from another process).
+    fn clamp_held_joints(&mut self) {
+        let (Some(hand_ik), Some(arm_ik)) = (self.hand_ik.as_ref(), self.arm_ik.as_ref()) else {
+            return;
+        };
+        for (i, s) in self.sides.iter_mut().enumerate() {
+            let model = &hand_ik[i].hand().model;
+            for ((q, lo), hi) in s.hand_q.iter_mut().zip(model.lower()).zip(model.upper()) {
+                *q = q.clamp(*lo, *hi);
+            }
+            let (lo, hi) = (arm_ik[i].lower(), arm_ik[i].upper());
+            for ((q, lo), hi) in s.arm_q.iter_mut().zip(lo).zip(hi) {
+                *q = q.clamp(lo, hi);
+            }
+        }
+    }
+}
+
+impl SideState {
+    fn freeze(&self) -> RetargetSideState {
+        RetargetSideState {
+            hand_q: self.hand_q,
+            arm_q: self.arm_q,
+            hand_valid_once: self.hand_valid_once,
+            arm_valid_once: self.arm_valid_once,
+            last_hand_ns: self.last_hand_ns,
+            last_worst_mm: self.last_worst_mm,
+        }
+    }
+
+    /// Takes over a frozen side; one with a value that is not finite (it cannot come from a
+    /// running node) is ignored.
+    fn thaw(&mut self, f: &RetargetSideState) {
+        let finite = f
+            .hand_q
+            .iter()
+            .chain(&f.arm_q)
+            .chain([&f.last_worst_mm])
+            .all(|v| v.is_finite());
+        if !finite || f.last_worst_mm < 0.0 {
+            return;
+        }
+        self.hand_q = f.hand_q;
+        self.arm_q = f.arm_q;
+        self.hand_valid_once = f.hand_valid_once;
+        self.arm_valid_once = f.arm_valid_once;
+        self.last_hand_ns = f.last_hand_ns;
+        self.last_worst_mm = f.last_worst_mm;
+        // The old answer was the old config's: a glove frame seen again is solved again.
+        self.last_solution = None;
+        // Frames older than the last one solved stay refused, as in the old process.
+        let _ = self.hand_check.in_order(f.last_hand_ns);
+    }
+}
+
 impl Operator for Retarget {
     const KIND: &'static str = "retarget.dexcap";
+    const STATE_VERSION: u32 = 1;
     type Config = RetargetConfig;
-    type State = ();
+    type State = RetargetState;
 
     fn new(config: RetargetConfig, ports: &mut PortDecl) -> Result<Self, InitError> {
         config
@@ -489,7 +589,24 @@ impl Operator for Retarget {
                 .map_err(|e| InitError::config("arm_ik", e.to_string()))
         };
         self.arm_ik = Some([arm()?, arm()?]);
+        self.clamp_held_joints();
         Ok(())
+    }
+
+    fn freeze(&self) -> RetargetState {
+        RetargetState {
+            left: Some(self.sides[0].freeze()),
+            right: Some(self.sides[1].freeze()),
+        }
+    }
+
+    fn thaw(&mut self, state: RetargetState) {
+        for (side, frozen) in self.sides.iter_mut().zip([state.left, state.right]) {
+            if let Some(f) = frozen {
+                side.thaw(&f);
+            }
+        }
+        self.clamp_held_joints();
     }
 
     fn step(&mut self, ctx: &mut Ctx<'_>) -> Result<Step, StepError> {

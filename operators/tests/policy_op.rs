@@ -11,7 +11,12 @@
 //!    when it could go is dropped and counted, and draws no noise;
 //! 3. a state without a recent point cloud, or with a NaN, is not stored (counted), and a request
 //!    with nothing stored is not answered;
-//! 4. config errors name the path or the field.
+//! 4. config errors name the path or the field;
+//! 5. hot swap: the state frozen by a running node and moved as JSON (below 1 MiB) into a fresh
+//!    one on the same services: a request in flight at the swap is answered by the new node (the
+//!    chunk carries its stamp, from the same observation and noise); the stored steps give the
+//!    new node the same next query as the old one; steps stored for another window shape are
+//!    dropped (the window refills) while the query count goes on.
 //!
 //! The inference runs on the node's own thread: the tests step the hosts at increasing times with
 //! a short sleep in between until the chunk arrives, a bounded number of steps. No figure here is
@@ -26,7 +31,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use dexflow_operators::robot::low_dim;
-use dexflow_operators::robot::policy::Policy;
+use dexflow_operators::robot::policy::{Policy, PolicyState};
 use dexflow_policy::model::{Metadata, Model, Observation};
 use dexflow_runtime::host::Host;
 use dexflow_runtime::launch::{InputLaunch, NodeLaunch};
@@ -116,7 +121,8 @@ fn edge(service: String, max_slice_len: usize) -> EdgeParams {
         service,
         buffer: 16,
         max_subscribers: 4,
-        max_publishers: 2,
+        // The swap tests run two replacements beside the node.
+        max_publishers: 3,
         max_slice_len,
     }
 }
@@ -753,5 +759,217 @@ fn config_errors_name_the_path_or_the_field() {
             )
             .unwrap()
             .is_ok()
+    );
+}
+
+// ---------------------------------------------------------------------------------------------
+// 5. Hot swap.
+
+type PolicyHost = Host<local::Service, Policy>;
+
+/// A fresh `policy.diffusion` node beside the rig's, on the same data services (as a hot-swap
+/// replacement starts), with `seed`; named `node` (a node's own services, its statistics, take
+/// the old node and one replacement at most).
+fn replacement(r: &Rig, name: &str, node: &str, seed: u64) -> PolicyHost {
+    let mut spec = r.node.launch_spec().clone();
+    spec.config["seed"] = seed.into();
+    spec.node = node.into();
+    Host::launch(spec, &iox_config("dfpol", name)).unwrap()
+}
+
+/// The rig's node's handover as JSON text, and the frozen state in it.
+fn handover_json(r: &Rig) -> (String, PolicyState) {
+    let body = r.node.hand_over(None).unwrap();
+    let state: PolicyState = serde_json::from_value(body.state.clone()).unwrap();
+    (serde_json::to_string(&body).unwrap(), state)
+}
+
+/// Continues `node` from a handover in JSON.
+fn take_over(node: &mut PolicyHost, json: &str) {
+    node.take_over(serde_json::from_str(json).unwrap(), false)
+        .unwrap();
+}
+
+impl Rig {
+    /// Steps the feed at `t`, then the rig's node and each of `others`, each followed by the
+    /// collector: the chunks each published (the rig's node first).
+    fn step_all(&mut self, others: &mut [&mut PolicyHost], t: u64) -> Vec<Vec<ActionChunk>> {
+        assert!(t >= self.t, "step times go forward");
+        self.t = t;
+        self.feed.step_at(t).unwrap();
+        let mut got = Vec::new();
+        for i in 0..=others.len() {
+            match i {
+                0 => self.node.step_at(t).unwrap(),
+                _ => others[i - 1].step_at(t).unwrap(),
+            };
+            self.collect.step_at(t).unwrap();
+            got.push(SEEN.with(|s| std::mem::take(&mut *s.borrow_mut())));
+        }
+        got
+    }
+
+    /// As `wait_for`, until the rig's node and each of `others` published `n` chunks.
+    fn wait_for_all(
+        &mut self,
+        others: &mut [&mut PolicyHost],
+        n: usize,
+        what: &str,
+    ) -> Vec<Vec<ActionChunk>> {
+        let mut got = vec![Vec::new(); others.len() + 1];
+        for _ in 0..MAX_WAIT_STEPS {
+            if got.iter().all(|g| g.len() >= n) {
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(2));
+            let t = self.t + WAIT_STEP_NS;
+            for (g, new) in got.iter_mut().zip(self.step_all(others, t)) {
+                g.extend(new);
+            }
+        }
+        for (i, g) in got.iter().enumerate() {
+            assert_eq!(g.len(), n, "{what}: chunks of node {i} after waiting");
+        }
+        got
+    }
+}
+
+#[test]
+fn a_request_in_flight_at_a_swap_is_answered_by_the_new_node() {
+    let seed = 13;
+    let name = "swapflight";
+    let mut r = rig(name, seed);
+    let meta = meta();
+    // Stored: 0, 50, 100, 150 ms: the ring (obs_horizon + 1 steps) is full.
+    let fed = feed_states(&mut r, 0, 170, &[1000, 640]);
+    let req = request(at(175), 17.5);
+    queue(Sample::Request(req.clone()));
+    assert!(r.step(at(175)).is_empty(), "the query took no time");
+    // The swap at the boundary after this step: the query runs on the old node's thread (its
+    // answer is never published: the old node is dropped).
+    let mut new = replacement(&r, name, "policy", seed);
+    let (json, state) = handover_json(&r);
+    // The state as the handover carries it (a `serde_json::Value` in the body).
+    let body: serde_json::Value = serde_json::from_str(&json).unwrap();
+    let frozen = body["state"].to_string();
+    println!(
+        "frozen policy state: {} bytes of JSON ({} in the whole handover)",
+        frozen.len(),
+        json.len()
+    );
+    assert!(frozen.len() < 1 << 20, "{} bytes", frozen.len());
+    assert!(json.len() < 1 << 20, "{} bytes", json.len());
+    assert_eq!(state.ring.len(), meta.obs_horizon + 1);
+    assert_eq!(state.appended, 4);
+    assert_eq!(
+        state.in_flight.as_ref().map(|q| q.capture_ns),
+        Some(at(175)),
+        "the request in flight"
+    );
+    assert_eq!((state.queries, &state.waiting), (0, &None));
+    take_over(&mut new, &json);
+    drop(std::mem::replace(&mut r.node, new));
+
+    // The new node answers it: the old node's observation (steps 50, 100 and the request, with
+    // the newest cloud, 150 ms) and the old node's noise (the seed's first).
+    let chunks = r.wait_for(1, "the request in flight");
+    let c = &chunks[0];
+    assert_eq!(c.header.capture_ns, at(175), "the request's stamp");
+    assert_eq!(c.observation_ns, [at(50), at(100), at(175), 0]);
+    let window = [
+        (&fed[&50].0, fed[&50].1.as_deref().unwrap()),
+        (&fed[&100].0, fed[&100].1.as_deref().unwrap()),
+        (&*req, fed[&150].1.as_deref().unwrap()),
+    ];
+    let n = meta.pred_horizon * meta.action_dim;
+    assert_chunk_rows(
+        c,
+        &query(&window, &Noise::new(seed).next(n)),
+        "after the swap",
+    );
+    assert_eq!(r.node.operator().queries(), 1);
+}
+
+#[test]
+fn stored_steps_give_the_same_next_query_and_steps_of_another_shape_are_dropped() {
+    let seed = 21;
+    let name = "swapring";
+    let mut r = rig(name, seed);
+    let meta = meta();
+    let n = meta.pred_horizon * meta.action_dim;
+    let mut noise = Noise::new(seed);
+    // One query answered by the old node (the seed's first noise; waiting advances the step time
+    // by 0.4 s at most), then stored: 1000, 1050, 1100, 1150 ms (the ring's obs_horizon + 1).
+    let mut fed = feed_states(&mut r, 0, 20, &[1000]);
+    queue(Sample::Request(request(at(25), 2.5)));
+    assert!(r.step(at(25)).is_empty());
+    r.wait_for(1, "the old node's query");
+    noise.next(n);
+    fed.extend(feed_states(&mut r, 1000, 1170, &[800]));
+
+    // Two fresh nodes take over the old one's state: `same` as it is; `other` as if it had been
+    // stored for a model of 500 points.
+    let mut same = replacement(&r, name, "policy", seed);
+    let mut other = replacement(&r, name, "policy_other", seed);
+    let (json, frozen) = handover_json(&r);
+    assert_eq!((frozen.queries, frozen.appended), (1, 5));
+    assert_eq!(
+        (&frozen.in_flight, &frozen.waiting),
+        (&None, &None),
+        "nothing pending"
+    );
+    take_over(&mut same, &json);
+    let mut body: serde_json::Value = serde_json::from_str(&json).unwrap();
+    body["state"]["num_points"] = 500.into();
+    for step in body["state"]["ring"].as_array_mut().unwrap() {
+        // Hex, 8 digits a value.
+        let points = step["points"].as_str().unwrap()[..500 * meta.point_dim * 8].to_owned();
+        step["points"] = points.into();
+    }
+    take_over(&mut other, &body.to_string());
+
+    // The old node and the two new ones see the same inputs: a state with a cloud at 1200 ms, a
+    // request at 1223 ms.
+    let s1200 = state(at(1200), 120.0);
+    let c1200 = cloud(900, 1200.0);
+    queue(cloud_sample(at(1200), &c1200));
+    queue(Sample::State(Box::new(s1200)));
+    let req = request(at(1223), 122.3);
+    queue(Sample::Request(req.clone()));
+    for got in r.step_all(&mut [&mut same, &mut other], at(1223)) {
+        assert!(got.is_empty(), "the query took no time");
+    }
+    let chunks = r.wait_for_all(&mut [&mut same, &mut other], 1, "after the swap");
+    let (old_c, same_c, other_c) = (&chunks[0][0], &chunks[1][0], &chunks[2][0]);
+
+    // The old node's answer: steps 1100 and 1150 (stored before the swap), the seed's second
+    // noise.
+    assert_eq!(old_c.observation_ns, [at(1100), at(1150), at(1223), 0]);
+    let window = [
+        (&fed[&1100].0, fed[&1100].1.as_deref().unwrap()),
+        (&fed[&1150].0, fed[&1150].1.as_deref().unwrap()),
+        (&*req, c1200.as_slice()),
+    ];
+    let second = noise.next(n);
+    assert_chunk_rows(old_c, &query(&window, &second), "the old node");
+    // The new node with the steps: the same query, the same chunk.
+    assert_eq!(same_c.observation_ns, old_c.observation_ns);
+    assert_eq!(same_c.header.capture_ns, old_c.header.capture_ns);
+    assert_eq!(same_c.header.origin_ns, old_c.header.origin_ns);
+    assert_eq!(
+        (same_c.horizon, same_c.execute, same_c.actions),
+        (old_c.horizon, old_c.execute, old_c.actions),
+        "the same chunk"
+    );
+    // The new node without them: only the step stored after the swap (1200 ms, not 45 ms older
+    // than the request), so the request's state fills the window; the count went on (the second
+    // noise).
+    assert_eq!(other_c.observation_ns, [at(1223), at(1223), at(1223), 0]);
+    let alone = [(&*req, c1200.as_slice()); 3];
+    assert_chunk_rows(other_c, &query(&alone, &second), "the dropped steps");
+    assert_eq!(
+        (same.operator().queries(), other.operator().queries()),
+        (1, 1),
+        "one query each"
     );
 }

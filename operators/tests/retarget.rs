@@ -9,7 +9,11 @@
 //!    held exactly and flagged while the other follows;
 //! 4. a wrist 10 m away flagged UNREACHABLE with the joints in their limits, an invalid one held;
 //! 5. config errors naming the field;
-//! 6. the default mapping against the flat LEAP hand, and its left/right mirror symmetry.
+//! 6. the default mapping against the flat LEAP hand, and its left/right mirror symmetry;
+//! 7. hot swap: the state frozen by a running node and moved as JSON into a fresh one on the same
+//!    services: with the same config the new node's commands equal the old node's bit for bit;
+//!    with another config it holds the old node's last joints in TRACK, then solves from them
+//!    within the hand's motion bound (a cold start holds the rest pose in HOLD instead).
 //!
 //! Hosts are stepped on one thread, so nothing here waits, and no figure is a wall-clock duration.
 
@@ -27,7 +31,8 @@ use dexflow_kinematics::robots::{
     FINGERS, HandSide, LEAP_REST, LEFT_REVERSED_JOINTS, LeapHand, PANDA_READY, Panda,
 };
 use dexflow_operators::retarget::{
-    Retarget, SideMapping, TIP_JOINTS, calibrate_finger_offsets, fingertip_targets,
+    Retarget, RetargetState, SideMapping, TIP_JOINTS, calibrate_finger_offsets, fingertip_targets,
+    leap_rest,
 };
 use dexflow_operators::sources::sim_rig::hand_model::{self, HandAngles, HandJointPoses};
 use dexflow_operators::sources::sim_rig::{Rigid, Scene, SceneState, SimRigConfig, xyzw};
@@ -179,21 +184,26 @@ impl Rig {
         self.feed.step_at(t).unwrap();
         self.node.step_at(t).unwrap();
         self.collect.step_at(t).unwrap();
-        SEEN.with(|s| {
-            let mut s = s.borrow_mut();
-            let (c, st) = (
-                std::mem::take(&mut s.commands),
-                std::mem::take(&mut s.status),
-            );
-            assert_eq!(c.len(), st.len(), "a status with every command");
-            assert!(
-                c.len() <= 1,
-                "at most one command per step, got {}",
-                c.len()
-            );
-            c.first().copied().zip(st.first().copied())
-        })
+        taken()
     }
+}
+
+/// The command and status the collector took in its last step, if any.
+fn taken() -> Option<(RobotCommand, RetargetStatus)> {
+    SEEN.with(|s| {
+        let mut s = s.borrow_mut();
+        let (c, st) = (
+            std::mem::take(&mut s.commands),
+            std::mem::take(&mut s.status),
+        );
+        assert_eq!(c.len(), st.len(), "a status with every command");
+        assert!(
+            c.len() <= 1,
+            "at most one command per step, got {}",
+            c.len()
+        );
+        c.first().copied().zip(st.first().copied())
+    })
 }
 
 fn queue(s: Sample) {
@@ -1446,5 +1456,211 @@ fn default_finger_offsets_are_the_calibrated_ones() {
             from_zero[0] > from_defaults[0] + 3.0,
             "{hand_side:?}: zero offsets {from_zero:?} vs defaults {from_defaults:?}"
         );
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// 7. Hot swap.
+
+type RetargetHost = Host<local::Service, Retarget>;
+
+/// A fresh retargeting node beside the rig's, on its services (as a hot-swap replacement
+/// starts), with `config` and `rate_hz`.
+fn replacement(
+    name: &str,
+    rig: &Rig,
+    config: serde_json::Value,
+    rate_hz: Option<f64>,
+) -> RetargetHost {
+    let spec = NodeLaunch {
+        config,
+        rate_hz,
+        ..rig.node.launch_spec().clone()
+    };
+    Host::launch(spec, &iox_config("dfrt", name)).unwrap()
+}
+
+/// Feeds both sides' glove frames and wrist poses of the rig's script at ticks `ticks`, stepping
+/// the rig: the last command.
+fn feed_script(rig: &mut Rig, scene: &Scene, ticks: std::ops::Range<u64>) -> RobotCommand {
+    let mut last = None;
+    for k in ticks {
+        let state = scene.state_at(k as f64 * TICK as f64 * 1e-9);
+        for side in 0..2 {
+            queue_side(&state, side, true, true, at(k));
+        }
+        last = Some(rig.tick(at(k)).expect("a command").0);
+    }
+    last.expect("at least one tick")
+}
+
+/// The rig's node's handover as JSON text, and the frozen state in it.
+fn handover_json(rig: &Rig) -> (String, RetargetState) {
+    let body = rig.node.hand_over(None).unwrap();
+    let state = serde_json::from_value(body.state.clone()).unwrap();
+    (serde_json::to_string(&body).unwrap(), state)
+}
+
+/// Publishes what is queued, steps the rig's node and `other`, each followed by the collector, at
+/// `t`: what each published.
+#[allow(clippy::type_complexity)]
+fn tick_both(
+    rig: &mut Rig,
+    other: &mut RetargetHost,
+    t: u64,
+) -> (
+    Option<(RobotCommand, RetargetStatus)>,
+    Option<(RobotCommand, RetargetStatus)>,
+) {
+    rig.feed.step_at(t).unwrap();
+    rig.node.step_at(t).unwrap();
+    rig.collect.step_at(t).unwrap();
+    let first = taken();
+    other.step_at(t).unwrap();
+    rig.collect.step_at(t).unwrap();
+    (first, taken())
+}
+
+/// A status without its header and solve time (which differ between two nodes).
+fn solved(mut s: RetargetStatus) -> RetargetStatus {
+    s.header = Header::default();
+    s.solve_us = 0;
+    s
+}
+
+#[test]
+fn a_thawed_node_continues_with_the_same_commands() {
+    let name = "swap";
+    let scene = Scene::new(&SimRigConfig::default());
+    let mut rig = rig(name, serde_json::Value::Null, None);
+    let last = feed_script(&mut rig, &scene, 0..40);
+    assert_eq!(last.mode, command_mode::TRACK);
+
+    // The swap at the boundary after tick 39.
+    let (json, state) = handover_json(&rig);
+    assert_eq!(state, rig.node.operator().freeze());
+    for (i, side) in [state.left, state.right].into_iter().enumerate() {
+        let side = side.expect("both sides frozen");
+        assert!(side.hand_valid_once && side.arm_valid_once);
+        assert_eq!(side.last_hand_ns, at(39));
+        assert_eq!(side.hand_q, last.hands[i], "the last hand joints commanded");
+        assert_eq!(
+            side.arm_q, last.arms[i].joints,
+            "the last arm joints commanded"
+        );
+    }
+    let mut new = replacement(name, &rig, serde_json::Value::Null, None);
+    new.take_over(serde_json::from_str(&json).unwrap(), false)
+        .unwrap();
+
+    // The old node and the new one see the same glove frames and wrist poses: the same commands
+    // and the same solves, bit for bit (the IK is deterministic for a warm start, a motion bound
+    // and a re-solve threshold, which all come from the state).
+    for k in 40..52 {
+        let state = scene.state_at(k as f64 * TICK as f64 * 1e-9);
+        for side in 0..2 {
+            queue_side(&state, side, true, true, at(k));
+        }
+        let (old, thawed) = tick_both(&mut rig, &mut new, at(k));
+        let ((oc, os), (nc, ns)) = (old.unwrap(), thawed.unwrap());
+        assert_eq!(nc.mode, command_mode::TRACK, "tick {k}");
+        assert_eq!(
+            (nc.hands, nc.arms, nc.header.capture_ns),
+            (oc.hands, oc.arms, oc.header.capture_ns),
+            "tick {k}: the command"
+        );
+        assert_eq!(solved(ns), solved(os), "tick {k}: the status");
+    }
+}
+
+#[test]
+fn a_thawed_node_with_another_config_holds_the_last_joints_and_tracks_without_a_jump() {
+    let name = "swapcfg";
+    let scene = Scene::new(&SimRigConfig::default());
+    let models = Models::load();
+    let mut rig = rig(name, serde_json::Value::Null, None);
+    let last = feed_script(&mut rig, &scene, 0..40);
+    let (json, _) = handover_json(&rig);
+
+    // The replacement runs periodically, with a shorter max_age_ms and another IK config; the old
+    // node retires.
+    let config = json!({
+        "max_age_ms": 30.0,
+        "recover_mm": 8.0,
+        "hand_ik": { "rest_weight": 0.02 },
+    });
+    let mut new = replacement(name, &rig, config.clone(), Some(20.0));
+    new.take_over(serde_json::from_str(&json).unwrap(), false)
+        .unwrap();
+    drop(std::mem::replace(&mut rig.node, new));
+
+    // 40 ms after the last samples, with none newer (too old for the new max_age_ms): the old
+    // node's last joints, held in TRACK, each side flagged.
+    let (c, s) = rig.tick(at(39) + 40 * MS).expect("a periodic command");
+    assert_eq!(c.mode, command_mode::TRACK, "no HOLD after the swap");
+    for side in 0..2 {
+        assert_eq!(c.hands[side], last.hands[side], "held hand {side}");
+        assert_eq!(c.arms[side], last.arms[side], "held arm {side}");
+        assert_eq!(s.hand_flags[side], retarget_hand_flags::INVALID_TARGET);
+        assert_eq!(s.arm_flags[side], retarget_arm_flags::INVALID_TARGET);
+    }
+
+    // The next frames, 50 ms after the last ones solved: solved by the new config from the last
+    // joints, each hand joint within the motion bound (max_hand_speed, 8.48 rad/s, times 50 ms),
+    // each arm joint within the bound the script test keeps (3 times its velocity limit's move
+    // per tick), in TRACK.
+    let state = scene.state_at(40.0 * TICK as f64 * 1e-9);
+    for side in 0..2 {
+        queue_side(&state, side, true, true, at(40));
+    }
+    let (c, s) = rig.tick(at(40)).expect("a command");
+    models.check_command(&c, "after the swap");
+    assert_eq!(c.mode, command_mode::TRACK);
+    let tick_s = TICK as f64 * 1e-9;
+    let arm_bound: Vec<f64> = models
+        .panda
+        .model
+        .velocity_limits()
+        .iter()
+        .map(|v| 3.0 * v * tick_s)
+        .collect();
+    for side in 0..2 {
+        assert_eq!(s.hand_flags[side] & retarget_hand_flags::INVALID_TARGET, 0);
+        assert_eq!(s.arm_flags[side] & retarget_arm_flags::INVALID_TARGET, 0);
+        let hand_step = max_abs_diff(&c.hands[side], &last.hands[side]);
+        assert!(
+            hand_step <= 8.48 * tick_s + 1e-9,
+            "{}: hand joints moved {hand_step} rad",
+            SIDE_NAMES[side]
+        );
+        for (j, (q, p)) in c.arms[side]
+            .joints
+            .iter()
+            .zip(&last.arms[side].joints)
+            .enumerate()
+        {
+            assert!(
+                (q - p).abs() <= arm_bound[j],
+                "{}: arm joint {j} moved {} rad",
+                SIDE_NAMES[side],
+                (q - p).abs()
+            );
+        }
+    }
+
+    // A cold start instead (the same handover without its state): the rest pose and the ready
+    // posture, in HOLD, until both sides have had a sample.
+    let mut cold = replacement(name, &rig, config, Some(20.0));
+    cold.take_over(serde_json::from_str(&json).unwrap(), true)
+        .unwrap();
+    let t = at(40) + 40 * MS;
+    rig.feed.step_at(t).unwrap();
+    cold.step_at(t).unwrap();
+    rig.collect.step_at(t).unwrap();
+    let (c, _) = taken().expect("a periodic command");
+    assert_eq!(c.mode, command_mode::HOLD);
+    for side in 0..2 {
+        assert_eq!(c.hands[side], leap_rest(SIDES[side]));
+        assert_eq!(c.arms[side].joints, PANDA_READY);
     }
 }

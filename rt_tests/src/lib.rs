@@ -276,12 +276,15 @@ pub fn text(o: &Output) -> String {
     )
 }
 
-/// Everything dexflow needs from a recording: decoded samples per stream, metadata, attachment
-/// names, and whether it read to the end (`error`: why not).
+/// Everything dexflow needs from a recording: decoded samples per stream, graph events, metadata,
+/// attachment names, and whether it read to the end (`error`: why not).
 #[derive(Debug, Default)]
 pub struct Recording {
     /// Decoded samples per stream (`node/output`), in file order.
     pub samples: BTreeMap<String, Vec<Sample>>,
+    /// The graph events (the JSON messages of channels whose topic ends with `/_events`), in
+    /// log-time order (file order among equal times).
+    pub events: Vec<serde_json::Value>,
     /// Metadata records by name.
     pub metadata: BTreeMap<String, BTreeMap<String, String>>,
     /// Attachment names.
@@ -290,11 +293,15 @@ pub struct Recording {
     pub error: Option<String>,
 }
 
-/// Reads a whole recording with dexflow's own decoder; panics if a message does not decode.
+/// Reads a whole recording with dexflow's own decoder; panics if a message does not decode (a
+/// graph event that is not JSON included).
 pub fn read_recording(path: &Path) -> Recording {
     let mut r = Recording::default();
     let mut channels: BTreeMap<u16, (String, Kind, Role)> = BTreeMap::new();
     let mut decoders: BTreeMap<String, Decoder> = BTreeMap::new();
+    // Graph-event channels (JSON, not a dexflow message type: the decoders never see them).
+    let mut event_channels: BTreeMap<u16, String> = BTreeMap::new();
+    let mut events: Vec<(u64, serde_json::Value)> = Vec::new();
     let mut s = McapStream::open(path).unwrap();
     let mut failure = None;
     loop {
@@ -307,10 +314,22 @@ pub fn read_recording(path: &Path) -> Recording {
                     m.get("dexflow.role").and_then(|x| Role::parse(x)),
                 ) {
                     channels.insert(c.id, (st.clone(), k, role));
+                } else if c.topic.ends_with("/_events") {
+                    event_channels.insert(c.id, c.topic.clone());
                 }
             }
             Record::Message { header, data } => {
-                if let Some((st, k, role)) = channels.get(&header.channel_id) {
+                if let Some(topic) = event_channels.get(&header.channel_id) {
+                    match serde_json::from_slice(&data) {
+                        Ok(v) => events.push((header.log_time, v)),
+                        Err(e) => {
+                            failure = Some(format!(
+                                "{topic}: event at log time {} is not JSON: {e}",
+                                header.log_time
+                            ))
+                        }
+                    }
+                } else if let Some((st, k, role)) = channels.get(&header.channel_id) {
                     let d = decoders
                         .entry(st.clone())
                         .or_insert_with(|| Decoder::new(*k));
@@ -342,5 +361,8 @@ pub fn read_recording(path: &Path) -> Recording {
         "{}: a message did not decode",
         path.display()
     );
+    // A stable sort: events of the same instant stay in the order they were written.
+    events.sort_by_key(|(t, _)| *t);
+    r.events = events.into_iter().map(|(_, v)| v).collect();
     r
 }

@@ -204,3 +204,88 @@ impl Rate {
         })
     }
 }
+
+#[test]
+fn the_retargeting_is_swapped_to_a_new_config_during_capture() {
+    let p = prefix("retargetswap");
+    let dir = std::env::temp_dir().join(format!("dexflow-capswap-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("capture.mcap");
+    // The capture graph at a small image size, with the retargeting, recorded.
+    let text_graph = std::fs::read_to_string(workspace().join("graphs/dexcap_capture.yaml"))
+        .unwrap()
+        .replace("width: 1280, height: 720", "width: 160, height: 90")
+        .replace(
+            "width: 1280\n      height: 720",
+            "width: 160\n      height: 90",
+        )
+        .replace("graph: dexcap-capture", "graph: capture-swap");
+    assert!(
+        !text_graph.contains("width: 1280"),
+        "the capture graph's image size changed"
+    );
+    assert!(
+        text_graph.contains("width: 160"),
+        "the capture graph changed"
+    );
+    let g = graph_file("capture-swap", &text_graph);
+    let cfg = dir.join("retarget.yaml");
+    // A retuned IK: slower finger joints, an earlier re-solve.
+    std::fs::write(&cfg, "max_hand_speed: 6.0\nrecover_mm: 5.0\n").unwrap();
+    let run = Running::start(
+        &p,
+        g.to_str().unwrap(),
+        &["--record", file.to_str().unwrap()],
+    );
+    wait_for(LONG, "all nodes running", || {
+        ps(&p, "capture-swap").filter(|r| r.len() == 5 && r.iter().all(|n| n.2 == "running"))
+    });
+    std::thread::sleep(Duration::from_secs(3));
+    let o = dexflow_cmd(
+        &p,
+        &["swap", "retarget", "--config", cfg.to_str().unwrap()],
+        LONG,
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    std::thread::sleep(Duration::from_secs(3));
+    let o = run.interrupt(LONG);
+    let log = text(&o);
+    assert!(o.status.success(), "{log}");
+    assert!(log.contains("recorder: no sample was dropped"), "{log}");
+    assert!(leftovers(&p).is_empty(), "shared memory left behind");
+    let r = read_recording(&file);
+    assert_eq!(r.error, None);
+    let seqs = |s: &str| -> Vec<u64> { r.samples[s].iter().map(|x| x.header().seq).collect() };
+    for s in ["retarget/command", "retarget/status"] {
+        let q = seqs(s);
+        assert_eq!(
+            q,
+            (0..q.len() as u64).collect::<Vec<_>>(),
+            "{s}: no seq lost or repeated"
+        );
+    }
+    // One IK answer per 20 Hz glove sample, across the swap: none lost, none twice.
+    let caps =
+        |s: &str| -> Vec<u64> { r.samples[s].iter().map(|x| x.header().capture_ns).collect() };
+    let hands = caps("down/right_hand");
+    let answers = caps("retarget/command");
+    assert_eq!(
+        answers[..],
+        hands[..answers.len()],
+        "retarget/command follows down/right_hand"
+    );
+    assert!(hands.len() - answers.len() <= 2);
+    let committed: Vec<&serde_json::Value> = r
+        .events
+        .iter()
+        .filter(|e| e["kind"] == "swap_committed")
+        .collect();
+    assert_eq!(committed.len(), 1, "{:#?}", r.events);
+    assert_eq!(committed[0]["detail"]["new_config"]["max_hand_speed"], 6.0);
+    assert_eq!(
+        committed[0]["detail"]["config_file"],
+        cfg.display().to_string()
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -379,3 +379,119 @@ fn the_correction_graph_switches_to_teleoperation_and_back() {
     );
     assert!(residual >= 1, "no residual correction");
 }
+
+/// Copies a directory's files (a model directory) to `to`.
+fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        if e.file_type().unwrap().is_file() {
+            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+        }
+    }
+}
+
+/// Missing points of the `period_ns` grid among `stamps` inside `[from, to]`.
+fn missing_ticks(stamps: &[u64], period_ns: u64, from: u64, to: u64) -> Vec<u64> {
+    stamps
+        .windows(2)
+        .filter(|w| w[1] >= from && w[0] <= to && w[1] - w[0] != period_ns)
+        .map(|w| w[0])
+        .collect()
+}
+
+#[test]
+fn the_policy_is_swapped_to_another_model_directory_during_a_rollout() {
+    let p = prefix("policyswap");
+    let file = out("policyswap");
+    let dir = file.parent().unwrap().to_path_buf();
+    // A second model directory: the replacement loads and verifies its own files.
+    let other = dir.join("small-b");
+    copy_dir(&workspace().join("operators/policy/models/small"), &other);
+    let to_b = dir.join("b.yaml");
+    std::fs::write(&to_b, format!("model: {}\nseed: 1\n", other.display())).unwrap();
+    let to_a = dir.join("a.yaml");
+    std::fs::write(&to_a, "model: operators/policy/models/small\nseed: 1\n").unwrap();
+    let run = Running::start(
+        &p,
+        "graphs/dexcap_rollout.yaml",
+        &["--record", file.to_str().unwrap()],
+    );
+    wait_for(LONG, "all nodes running", || {
+        ps(&p, "dexcap-rollout").filter(|r| r.len() == 7 && r.iter().all(|n| n.2 == "running"))
+    });
+    std::thread::sleep(Duration::from_secs(3));
+    for cfg in [&to_b, &to_a] {
+        let o = dexflow_cmd(
+            &p,
+            &["swap", "policy", "--config", cfg.to_str().unwrap()],
+            LONG,
+        );
+        assert!(o.status.success(), "{}", text(&o));
+        std::thread::sleep(Duration::from_secs(3));
+    }
+    let o = run.interrupt(LONG);
+    let log = text(&o);
+    assert!(o.status.success(), "{log}");
+    assert!(log.contains("recorder: no sample was dropped"), "{log}");
+    assert!(leftovers(&p).is_empty(), "shared memory left behind");
+    let r = read_recording(&file);
+
+    // The loop held through both swaps: every chunk answers a request, one query at a time,
+    // the requery rule, limits (the rollout test's checks).
+    check_loop(&r, "policy/actions", false);
+    let seq: Vec<u64> = r.samples["policy/actions"]
+        .iter()
+        .map(|s| s.header().seq)
+        .collect();
+    assert_eq!(
+        seq,
+        (0..seq.len() as u64).collect::<Vec<_>>(),
+        "policy/actions: sequence numbers continue across the swaps"
+    );
+    // No request answered twice.
+    let answered: Vec<u64> = chunks(&r, "policy/actions")
+        .iter()
+        .map(|c| c.header.capture_ns)
+        .collect();
+    let mut unique = answered.clone();
+    unique.dedup();
+    assert_eq!(answered, unique, "a request was answered twice");
+    let committed: Vec<&serde_json::Value> = r
+        .events
+        .iter()
+        .filter(|e| e["kind"] == "swap_committed")
+        .collect();
+    assert_eq!(committed.len(), 2, "{:#?}", r.events);
+    assert_eq!(
+        committed[0]["detail"]["new_config"]["model"],
+        other.display().to_string()
+    );
+    assert_eq!(
+        committed[1]["detail"]["new_config"]["model"],
+        "operators/policy/models/small"
+    );
+    // The 20 Hz controller missed no tick while the policy was swapped: its commands' stamps
+    // are on its 50 ms grid with no point missing from the request to one second after the
+    // takeover. And its own count of skipped ticks agrees with the grid over the whole run.
+    let stamps: Vec<u64> = commands(&r, "control/command")
+        .iter()
+        .map(|c| c.header.capture_ns)
+        .collect();
+    for e in &committed {
+        let t = &e["detail"]["timings"];
+        let (from, to) = (
+            t["request_ns"].as_u64().unwrap(),
+            t["committed_ns"].as_u64().unwrap() + 1_000_000_000,
+        );
+        let missing = missing_ticks(&stamps, 50_000_000, from, to);
+        assert!(
+            missing.is_empty(),
+            "control/command: ticks missing around the swap {e}: after {missing:?}"
+        );
+        assert!(
+            stamps.iter().any(|s| *s > to),
+            "the run went on after the swap"
+        );
+    }
+}

@@ -322,7 +322,7 @@ fn node_launch(node: &str, operator: &str, config: serde_json::Value, spin: bool
         restart: RestartSpec::default(),
         ready_timeout_s: 10.0,
         host: LOCAL_HOST.to_owned(),
-        bench: false,
+        ..NodeLaunch::new(GRAPH, node)
     }
 }
 

@@ -88,9 +88,21 @@ pub fn describe_external(
     exe: &Path,
     config: &serde_json::Value,
 ) -> Result<Result<OperatorDescription, ConfigError>, String> {
+    describe_command(exe, &[], config)
+}
+
+/// Like [`describe_external`], with `args` before [`DESCRIBE_FLAG`]: `dexflow node --kind KIND`
+/// describes a built-in operator with the code of that `dexflow` executable (what a hot swap to
+/// a rebuilt binary will run).
+pub fn describe_command(
+    exe: &Path,
+    args: &[&str],
+    config: &serde_json::Value,
+) -> Result<Result<OperatorDescription, ConfigError>, String> {
     use std::io::{Read, Write};
     use std::process::{Command, Stdio};
     let mut child = Command::new(exe)
+        .args(args)
         .arg(DESCRIBE_FLAG)
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())

@@ -31,6 +31,8 @@ pub mod supervised_state {
     pub const EXITED: u32 = 3;
     /// Stopping.
     pub const STOPPING: u32 = 4;
+    /// A hot swap of the node is in progress (the old process still runs it).
+    pub const SWAPPING: u32 = 5;
 
     /// A word for a state.
     pub fn name(s: u32) -> &'static str {
@@ -40,6 +42,7 @@ pub mod supervised_state {
             RESTARTING => "restarting",
             EXITED => "exited",
             STOPPING => "stopping",
+            SWAPPING => "swapping",
             _ => "unknown",
         }
     }

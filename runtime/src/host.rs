@@ -136,6 +136,9 @@ impl SlowSteps {
 /// How often statistics are published and housekeeping runs.
 pub const HOUSEKEEPING_NS: u64 = 200_000_000;
 
+/// How often an idle input-triggered node with a swap order looks for a boundary.
+const SWAP_POLL_NS: u64 = 10_000_000;
+
 /// Why a host could not start or had to stop.
 #[derive(Debug, thiserror::Error)]
 pub enum HostError {
@@ -198,6 +201,39 @@ pub enum RunEnd {
     Stopped,
     /// The operator said it was done.
     Done,
+    /// A hot-swap replacement took over; this process has stopped sending.
+    SwappedOut,
+}
+
+/// How a standby's wait ended ([`Host::stand_by`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum StandbyEnd {
+    /// The old node stopped: this process is the node now; call [`Host::run`].
+    Go,
+    /// The swap was called off; the old node keeps running.
+    Aborted(String),
+    /// Stop was requested.
+    Stopped,
+}
+
+/// Why a handover at one boundary did not happen.
+enum Handover {
+    /// The standby did not answer before the next tick: try a later boundary.
+    Late(String),
+    /// The swap cannot go on.
+    Failed(String),
+}
+
+/// A hot-swap order the running node is carrying out.
+#[derive(Debug, Clone, Copy)]
+struct SwapOrder {
+    swap_id: u64,
+    standby_pid: u32,
+    cold: bool,
+    /// Boundaries passed over for lack of slack, or tried without an answer in time.
+    deferred: u64,
+    /// Handover attempts so far.
+    attempts: u32,
 }
 
 struct InputInfo {
@@ -253,6 +289,12 @@ pub struct Host<S: Transport, O: Operator> {
     output_names: Vec<String>,
     /// The schedule phase a hot swap handed over, used by the next periodic run.
     resume: Option<crate::clock::SchedulePhase>,
+    /// The node's hot-swap channel (listened to from the start).
+    swap: crate::swap::SwapChannel<S>,
+    /// The swap being carried out.
+    swap_order: Option<SwapOrder>,
+    /// The last swap this node finished (aborted): later copies of its order are ignored.
+    swap_done: u64,
 }
 
 impl<S: Transport, O: Operator> core::fmt::Debug for Host<S, O> {
@@ -384,6 +426,8 @@ where
                 latency: RefCell::new(Histogram::new()),
                 last_seq: Cell::new(None),
                 dropped: Cell::new(0),
+                last_publish_ns: Cell::new(0),
+                skip_through_ns: Cell::new(0),
             });
             info.push(InputInfo {
                 name: d.name.clone(),
@@ -459,6 +503,16 @@ where
             );
         }
 
+        let standby = launch.swap.is_some();
+        // A standby sends small messages now, but a whole state once it is swapped in turn.
+        let swap = crate::swap::SwapChannel::open(
+            &node,
+            &launch.graph,
+            &launch.node,
+            crate::swap::MAX_SWAP_MESSAGE_BYTES,
+        )
+        .map_err(|e| transport(&e))?;
+
         operator.start().map_err(|source| HostError::Init {
             node: name.clone(),
             source,
@@ -466,7 +520,11 @@ where
         let mut stats: NodeStats = dexflow_schemas::zeroed();
         stats.node = FrameName::new(&launch.node);
         stats.pid = std::process::id();
-        stats.state = node_state::RUNNING;
+        stats.state = if standby {
+            node_state::STANDBY
+        } else {
+            node_state::RUNNING
+        };
         stats.rt_applied = 2;
         let now = now_ns();
         Ok(Self {
@@ -494,6 +552,9 @@ where
             faults,
             output_names,
             resume: None,
+            swap,
+            swap_order: None,
+            swap_done: 0,
         })
     }
 
@@ -527,11 +588,16 @@ where
                 loop {
                     match port.receive_one() {
                         Ok(true) => {
-                            got += 1;
                             if let Some(raw) = port.held() {
                                 // SAFETY: `held` points into the sample the port holds.
-                                slot.note_received(unsafe { &*raw.header }, now);
+                                let header = unsafe { &*raw.header };
+                                // Held (the latest value), but not new to this node.
+                                if slot.consumed_before(header) {
+                                    continue;
+                                }
+                                slot.note_received(header, now);
                             }
+                            got += 1;
                         }
                         Ok(false) => break,
                         Err(_) => {
@@ -739,6 +805,9 @@ where
         }
         self.next_housekeeping_ns = now + HOUSEKEEPING_NS;
         self.operator.housekeeping();
+        for o in &self.outputs {
+            o.port.borrow().connect_new_subscribers();
+        }
         let mut s = self.stats();
         s.header = Header {
             seq: self.steps,
@@ -792,6 +861,9 @@ where
                 return Ok(RunEnd::Done);
             }
             self.housekeeping(now_ns(), false);
+            if self.poll_swap(Some(&schedule)) {
+                return Ok(RunEnd::SwappedOut);
+            }
             if stop.load(Ordering::Relaxed) {
                 return Ok(RunEnd::Stopped);
             }
@@ -881,7 +953,13 @@ where
             let now = now_ns();
             self.check_idle_deadline(now)?;
             self.housekeeping(now, false);
+            if self.poll_swap(None) {
+                return Ok(RunEnd::SwappedOut);
+            }
             let mut timeout = self.next_housekeeping_ns.saturating_sub(now).max(1_000_000);
+            if self.swap_order.is_some() {
+                timeout = timeout.min(SWAP_POLL_NS);
+            }
             if let Some(d) = self.launch.deadline_ns {
                 let next_miss = self.last_step_ns + d * (self.idle_misses + 1);
                 timeout = timeout.min(next_miss.saturating_sub(now).max(100_000));
@@ -917,7 +995,336 @@ where
             }
             self.check_idle_deadline(now)?;
             self.housekeeping(now, false);
+            if self.poll_swap(None) {
+                return Ok(RunEnd::SwappedOut);
+            }
             core::hint::spin_loop();
+        }
+    }
+
+    /// At a step boundary of the running node: reads swap orders and, when one is for this
+    /// process and there is slack until the next tick (`schedule`, for a periodic node), hands
+    /// over. Returns true when the standby took over: the outputs are dropped and this process
+    /// has stopped sending. Any failure is reported to both other parties and the node goes on.
+    fn poll_swap(&mut self, schedule: Option<&Periodic>) -> bool {
+        use crate::swap::SwapMessage;
+        let me = std::process::id();
+        loop {
+            match self.swap.receive() {
+                Ok(Some((
+                    _,
+                    SwapMessage::Order {
+                        swap_id,
+                        old_pid,
+                        standby_pid,
+                        cold,
+                    },
+                ))) if old_pid == me && swap_id > self.swap_done => {
+                    if self.swap_order.is_none_or(|o| o.swap_id != swap_id) {
+                        // The handover segment is mapped now, outside the boundary.
+                        if let Err(e) = self.swap.prepare_to_send() {
+                            // Nothing can be sent: the supervisor's deadline ends the swap.
+                            eprintln!(
+                                "node `{}`: hot swap {swap_id} cannot go on, this process keeps running: {e}",
+                                self.launch.node
+                            );
+                            self.swap_done = swap_id;
+                            continue;
+                        }
+                        self.swap_order = Some(SwapOrder {
+                            swap_id,
+                            standby_pid,
+                            cold,
+                            deferred: 0,
+                            attempts: 0,
+                        });
+                        return false;
+                    }
+                }
+                // Only this node decides: a cancelled swap is answered with ABORT.
+                Ok(Some((_, SwapMessage::Cancel { swap_id })))
+                    if self.swap_order.is_some_and(|o| o.swap_id == swap_id) =>
+                {
+                    self.abort_swap(swap_id, "the supervisor called the swap off".into());
+                    return false;
+                }
+                Ok(Some(_)) => {}
+                Ok(None) => break,
+                Err(e) => {
+                    eprintln!("node `{}`: {e}", self.launch.node);
+                    break;
+                }
+            }
+        }
+        let Some(mut order) = self.swap_order else {
+            return false;
+        };
+        let boundary_ns = now_ns();
+        if let Some(s) = schedule
+            && s.next_deadline().saturating_sub(boundary_ns) < crate::swap::SWAP_MIN_SLACK_NS
+        {
+            order.deferred += 1;
+            self.swap_order = Some(order);
+            if order.deferred > crate::swap::SWAP_MAX_DEFER_TICKS {
+                self.abort_swap(
+                    order.swap_id,
+                    format!(
+                        "in {} ticks `{}` never ended a step with {} ms to spare before its next tick",
+                        crate::swap::SWAP_MAX_DEFER_TICKS,
+                        self.launch.node,
+                        crate::swap::SWAP_MIN_SLACK_NS / 1_000_000
+                    ),
+                );
+            }
+            return false;
+        }
+        order.attempts += 1;
+        self.swap_order = Some(order);
+        match self.hand_over_to_standby(order, schedule, boundary_ns) {
+            Ok(()) => true,
+            Err(Handover::Late(reason)) => {
+                // This boundary is given up; try again at a later one.
+                order.deferred += 1;
+                self.swap_order = Some(order);
+                let most = if schedule.is_some() {
+                    crate::swap::SWAP_MAX_DEFER_TICKS
+                } else {
+                    u64::from(crate::swap::SWAP_MAX_TRIGGERED_ATTEMPTS)
+                };
+                if order.deferred >= most {
+                    self.abort_swap(order.swap_id, reason);
+                }
+                false
+            }
+            Err(Handover::Failed(reason)) => {
+                self.abort_swap(order.swap_id, reason);
+                false
+            }
+        }
+    }
+
+    fn abort_swap(&mut self, swap_id: u64, reason: String) {
+        use crate::swap::SwapMessage;
+        eprintln!(
+            "node `{}`: hot swap {swap_id} aborted, this process keeps running: {reason}",
+            self.launch.node
+        );
+        let _ = self.swap.send(&SwapMessage::Abort { swap_id, reason });
+        self.swap_order = None;
+        self.swap_done = swap_id;
+    }
+
+    fn hand_over_to_standby(
+        &mut self,
+        order: SwapOrder,
+        schedule: Option<&Periodic>,
+        boundary_ns: u64,
+    ) -> Result<(), Handover> {
+        use crate::swap::SwapMessage;
+        let mut body = self
+            .hand_over(schedule.map(Periodic::phase))
+            .map_err(|e| Handover::Failed(e.to_string()))?;
+        if order.cold {
+            body.state = serde_json::Value::Null;
+        }
+        let steps = body.steps;
+        let state_bytes = self
+            .swap
+            .send(&SwapMessage::State {
+                swap_id: order.swap_id,
+                attempt: order.attempts,
+                body,
+            })
+            .map_err(|e| {
+                Handover::Failed(format!(
+                    "the frozen state of `{}` cannot be sent ({e}); a swap carries at most {} bytes: swap with a cold start or make `freeze` smaller",
+                    self.launch.node,
+                    crate::swap::MAX_HANDOVER_BYTES
+                ))
+            })?;
+        // Wait for the standby, but never past a margin before our own next tick: if it does
+        // not answer in time, this node steps on as if nothing happened.
+        let wait_until = match schedule {
+            Some(s) => {
+                let margin = (s.period_ns() as u64 / 10).min(1_000_000);
+                s.next_deadline().saturating_sub(margin)
+            }
+            None => boundary_ns + crate::swap::SWAP_ACCEPT_TIMEOUT_NS,
+        };
+        if now_ns() >= wait_until {
+            return Err(Handover::Late(format!(
+                "freezing and sending the state ({state_bytes} bytes) took until the next tick"
+            )));
+        }
+        loop {
+            match self.swap.receive() {
+                Ok(Some((pid, SwapMessage::Accepted { swap_id, attempt })))
+                    if pid == order.standby_pid
+                        && swap_id == order.swap_id
+                        && attempt == order.attempts =>
+                {
+                    break;
+                }
+                Ok(Some((pid, SwapMessage::Refused { swap_id, reason })))
+                    if pid == order.standby_pid && swap_id == order.swap_id =>
+                {
+                    return Err(Handover::Failed(format!(
+                        "the replacement refused the state: {reason}"
+                    )));
+                }
+                Ok(Some((_, SwapMessage::Cancel { swap_id }))) if swap_id == order.swap_id => {
+                    return Err(Handover::Failed(
+                        "the supervisor called the swap off".into(),
+                    ));
+                }
+                Ok(Some(_)) => continue,
+                Ok(None) => {}
+                Err(e) => return Err(Handover::Failed(e)),
+            }
+            if now_ns() >= wait_until {
+                return Err(Handover::Late(format!(
+                    "in {} attempts the replacement (pid {}) never accepted the state before the old node's next tick (the last window was {:.1} ms)",
+                    order.attempts,
+                    order.standby_pid,
+                    (wait_until - boundary_ns) as f64 / 1e6
+                )));
+            }
+            std::thread::sleep(Duration::from_micros(50));
+        }
+        // Our last samples reach every consumer before the standby's first: a subscriber
+        // drains the connections of dropped publishers first.
+        self.outputs.clear();
+        self.hist_publisher = None;
+        let go = SwapMessage::Go {
+            swap_id: order.swap_id,
+            boundary_ns,
+            next_tick_ns: schedule.map(Periodic::next_deadline),
+            state_bytes: state_bytes as u64,
+            steps,
+        };
+        // From here the standby is the node: if this send failed, it would wait and exit, and
+        // the supervisor restarts the node by its policy.
+        if let Err(e) = self.swap.send(&go) {
+            eprintln!(
+                "node `{}`: the standby accepted, but GO could not be sent: {e}",
+                self.launch.node
+            );
+        }
+        self.swap_order = None;
+        Ok(())
+    }
+
+    /// Runs a hot-swap replacement in standby: its ports are open and its operator started; it
+    /// publishes heartbeats (state STANDBY, the supervisor's ready signal) and neither steps nor
+    /// receives until the old node hands over its state. Returns [`StandbyEnd::Go`] once the old
+    /// node has stopped sending; the caller then applies the real-time settings and calls
+    /// [`Host::run`], which continues on the old node's schedule.
+    pub fn stand_by(&mut self, stop: &AtomicBool) -> Result<StandbyEnd, HostError> {
+        use crate::swap::SwapMessage;
+        let Some(standby) = self.launch.swap.clone() else {
+            return Ok(StandbyEnd::Go);
+        };
+        let node = self.launch.node.clone();
+        let transport = |m: String| HostError::Transport {
+            node: node.clone(),
+            message: m,
+        };
+        self.swap.prepare_to_send().map_err(transport)?;
+        let started = now_ns();
+        // When, from whom and which attempt's state was accepted last.
+        let mut accepted_at: Option<(u64, u32, u32)> = None;
+        loop {
+            if stop.load(Ordering::Relaxed) {
+                return Ok(StandbyEnd::Stopped);
+            }
+            let now = now_ns();
+            self.housekeeping(now, false);
+            while let Some((pid, m)) = self.swap.receive().map_err(&transport)? {
+                if m.swap_id() != standby.swap_id {
+                    continue;
+                }
+                match m {
+                    // A newer attempt replaces what an older one set (its boundary passed).
+                    SwapMessage::State { body, attempt, .. }
+                        if accepted_at.is_none_or(|(_, p, a)| p == pid && attempt > a) =>
+                    {
+                        let reply = match self.take_over(body, standby.cold) {
+                            Ok(()) => {
+                                accepted_at = Some((now_ns(), pid, attempt));
+                                SwapMessage::Accepted {
+                                    swap_id: standby.swap_id,
+                                    attempt,
+                                }
+                            }
+                            Err(e) => SwapMessage::Refused {
+                                swap_id: standby.swap_id,
+                                reason: e.to_string(),
+                            },
+                        };
+                        self.swap.send(&reply).map_err(&transport)?;
+                        if let SwapMessage::Refused { reason, .. } = reply {
+                            return Ok(StandbyEnd::Aborted(reason));
+                        }
+                    }
+                    SwapMessage::Go {
+                        swap_id,
+                        boundary_ns,
+                        next_tick_ns,
+                        state_bytes,
+                        steps,
+                    } if accepted_at.is_some_and(|(_, p, _)| p == pid) => {
+                        let _ = self.swap.send(&SwapMessage::TookOver {
+                            swap_id,
+                            boundary_ns,
+                            next_tick_ns,
+                            state_bytes,
+                            steps,
+                        });
+                        self.stats.state = node_state::RUNNING;
+                        let now = now_ns();
+                        self.started_ns = now;
+                        self.last_step_ns = now;
+                        return Ok(StandbyEnd::Go);
+                    }
+                    SwapMessage::Abort { reason, .. } => {
+                        return Ok(StandbyEnd::Aborted(format!(
+                            "the old node aborted: {reason}"
+                        )));
+                    }
+                    // Once accepted, only the old node decides (GO or ABORT): it may be sending
+                    // GO right now.
+                    SwapMessage::Cancel { .. } if accepted_at.is_none() => {
+                        return Ok(StandbyEnd::Aborted(
+                            "the supervisor called the swap off".into(),
+                        ));
+                    }
+                    _ => {}
+                }
+            }
+            if let Some((t, _, _)) = accepted_at {
+                if now_ns().saturating_sub(t) > 2_000_000_000 {
+                    return Ok(StandbyEnd::Aborted(
+                        "the old node sent neither GO nor ABORT within 2 s of the acceptance"
+                            .into(),
+                    ));
+                }
+                // Accepted: the old node answers within a fraction of its period.
+                std::thread::sleep(Duration::from_micros(50));
+            } else {
+                // A slow periodic node may defer its handover for many ticks.
+                let most = self.launch.rate_hz.map_or(0, |r| {
+                    (crate::swap::SWAP_MAX_DEFER_TICKS as f64 * 2e9 / r) as u64
+                });
+                let most = most.max(crate::swap::STANDBY_MAX_WAIT_NS);
+                if now.saturating_sub(started) > most {
+                    return Ok(StandbyEnd::Aborted(format!(
+                        "no handover within {} s of the standby's start",
+                        most / 1_000_000_000
+                    )));
+                }
+                // The old node waits for the answer only until just before its next tick.
+                std::thread::sleep(Duration::from_micros(100));
+            }
         }
     }
 
@@ -950,6 +1357,7 @@ where
                         crate::swap::InputMark {
                             last_seq: s.last_seq.get(),
                             last_rx_ns: s.last_rx_ns.get(),
+                            last_publish_ns: s.last_publish_ns.get(),
                         },
                     )
                 })
@@ -999,6 +1407,8 @@ where
             if let Some(m) = body.inputs.get(&info.name) {
                 slot.last_seq.set(m.last_seq);
                 slot.last_rx_ns.set(m.last_rx_ns);
+                slot.last_publish_ns.set(m.last_publish_ns);
+                slot.skip_through_ns.set(m.last_publish_ns);
             }
         }
         self.steps = body.steps;

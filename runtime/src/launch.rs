@@ -64,6 +64,23 @@ pub struct NodeLaunch {
     /// Publish full histograms for a benchmark (`dexflow bench GRAPH`).
     #[serde(default)]
     pub bench: bool,
+    /// The absolute path of the node's `config_file:` (whose content is `config`); `None` for
+    /// an inline config. `dexflow run --watch` watches it.
+    #[serde(default)]
+    pub config_file: Option<String>,
+    /// Set for a hot-swap replacement: it starts in standby and takes over from the running node.
+    #[serde(default)]
+    pub swap: Option<StandbyLaunch>,
+}
+
+/// How a hot-swap replacement starts ([`NodeLaunch::swap`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StandbyLaunch {
+    /// The swap it belongs to.
+    pub swap_id: u64,
+    /// Start without the running node's state.
+    pub cold: bool,
 }
 
 impl NodeLaunch {
@@ -88,6 +105,8 @@ impl NodeLaunch {
             ready_timeout_s: 10.0,
             host: crate::graph::LOCAL_HOST.to_owned(),
             bench: false,
+            config_file: None,
+            swap: None,
         }
     }
 }
@@ -235,6 +254,11 @@ pub fn plan(g: &CheckedGraph) -> BTreeMap<String, NodeLaunch> {
                 ready_timeout_s: spec.ready_timeout_s.unwrap_or(10.0),
                 host: checked.host.clone(),
                 bench: false,
+                config_file: checked
+                    .config_file
+                    .as_ref()
+                    .map(|p| p.display().to_string()),
+                swap: None,
             },
         );
     }

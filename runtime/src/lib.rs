@@ -5,6 +5,7 @@
 pub mod catalog;
 pub mod clock;
 pub mod control;
+pub mod events;
 pub mod graph;
 pub mod histogram;
 pub mod host;
@@ -17,3 +18,4 @@ pub mod rt;
 pub mod stats;
 pub mod supervisor;
 pub mod swap;
+pub mod watch;

@@ -21,7 +21,7 @@ use std::io::Read;
 use iceoryx2::prelude::*;
 
 use crate::catalog::{DESCRIBE_FLAG, DescribeAnswer};
-use crate::host::{Host, RunEnd, describe};
+use crate::host::{Host, RunEnd, StandbyEnd, describe};
 use crate::launch::{LAUNCH_ENV, NodeLaunch, PREFIX_ENV};
 use crate::operator::Operator;
 use crate::rt::{self, RtRequest};
@@ -79,19 +79,23 @@ pub fn quiet_iceoryx() {
     set_log_level_from_env_or(LogLevel::Error);
 }
 
-/// Answers `--dexflow-describe` (config JSON on stdin) for operator `O`.
-pub fn answer_describe<O: Operator>() -> i32 {
+/// The config a describe request sends on stdin (JSON; nothing: no config).
+pub fn describe_config_from_stdin() -> Result<serde_json::Value, String> {
     let mut text = String::new();
     let _ = std::io::stdin().read_to_string(&mut text);
-    let config: serde_json::Value = if text.trim().is_empty() {
-        serde_json::Value::Null
-    } else {
-        match serde_json::from_str(&text) {
-            Ok(v) => v,
-            Err(e) => {
-                eprintln!("config on stdin is not JSON: {e}");
-                return 2;
-            }
+    if text.trim().is_empty() {
+        return Ok(serde_json::Value::Null);
+    }
+    serde_json::from_str(&text).map_err(|e| format!("config on stdin is not JSON: {e}"))
+}
+
+/// Answers `--dexflow-describe` (config JSON on stdin) for operator `O`.
+pub fn answer_describe<O: Operator>() -> i32 {
+    let config = match describe_config_from_stdin() {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("{e}");
+            return 2;
         }
     };
     let answer = match describe::<O>(&config) {
@@ -103,20 +107,37 @@ pub fn answer_describe<O: Operator>() -> i32 {
 }
 
 /// Runs one node of operator `O` in this process until stopped. Returns the exit code.
+///
+/// A hot-swap replacement ([`NodeLaunch::swap`]) first waits in standby ([`Host::stand_by`]);
+/// its priority and CPU affinity are applied only when it takes over, so while it loads it
+/// cannot starve the node it replaces. Memory is locked before, as that may take a while.
 pub fn run_node<O: Operator>(launch: NodeLaunch) -> i32 {
     install_stop_handlers();
     quiet_iceoryx();
     let who = format!("{}/{}", launch.graph, launch.node);
+    let standby = launch.swap.is_some();
     let req = RtRequest {
         priority: launch.rt.priority,
         cpu: launch.rt.cpu,
         lock_memory: launch.rt.lock_memory,
     };
-    let asked = req.priority.is_some() || req.cpu.is_some() || req.lock_memory;
-    let report = asked.then(|| rt::apply(&req));
-    if let Some(r) = &report {
-        eprintln!("{who}: real-time settings:\n{r}");
-    }
+    let apply = |req: &RtRequest| {
+        let asked = req.priority.is_some() || req.cpu.is_some() || req.lock_memory;
+        let report = asked.then(|| rt::apply(req));
+        if let Some(r) = &report {
+            eprintln!("{who}: real-time settings:\n{r}");
+        }
+        report
+    };
+    let mut report = if standby {
+        apply(&RtRequest {
+            priority: None,
+            cpu: None,
+            lock_memory: req.lock_memory,
+        })
+    } else {
+        apply(&req)
+    };
     let config = iceoryx_config();
     let mut host = match Host::<ipc::Service, O>::launch(launch, &config) {
         Ok(h) => h,
@@ -125,11 +146,36 @@ pub fn run_node<O: Operator>(launch: NodeLaunch) -> i32 {
             return 2;
         }
     };
+    if standby {
+        match host.stand_by(&STOP) {
+            Ok(StandbyEnd::Go) => {
+                if req.priority.is_some() || req.cpu.is_some() {
+                    report = apply(&RtRequest {
+                        lock_memory: false,
+                        ..req
+                    });
+                }
+            }
+            Ok(StandbyEnd::Stopped) => return 0,
+            Ok(StandbyEnd::Aborted(why)) => {
+                eprintln!("{who}: hot swap not taken over: {why}");
+                return 3;
+            }
+            Err(e) => {
+                eprintln!("error: {e}");
+                return 2;
+            }
+        }
+    }
     if let Some(r) = &report {
         host.set_rt_applied(r.all_applied());
     }
     match host.run(&STOP) {
         Ok(RunEnd::Stopped) | Ok(RunEnd::Done) => 0,
+        Ok(RunEnd::SwappedOut) => {
+            eprintln!("{who}: handed over to its replacement; exiting");
+            0
+        }
         Err(e) => {
             eprintln!("error: {e}");
             1

@@ -443,9 +443,28 @@ pub(crate) struct InputSlot {
     pub last_seq: Cell<Option<u64>>,
     /// Samples published but never received (sequence gaps: a full queue overflowed).
     pub dropped: Cell<u64>,
+    /// Publish stamp of the last received sample.
+    pub last_publish_ns: Cell<u64>,
+    /// After a hot swap: samples published up to this stamp were consumed by the node this one
+    /// replaced, and are skipped once (0: none).
+    pub skip_through_ns: Cell<u64>,
 }
 
 impl InputSlot {
+    /// Whether a received sample was already consumed by the node this one replaced. The first
+    /// sample past the mark clears it.
+    pub(crate) fn consumed_before(&self, header: &Header) -> bool {
+        let mark = self.skip_through_ns.get();
+        if mark == 0 {
+            return false;
+        }
+        if header.publish_ns <= mark {
+            return true;
+        }
+        self.skip_through_ns.set(0);
+        false
+    }
+
     /// Notes one received sample for the statistics.
     pub(crate) fn note_received(&self, header: &Header, now: u64) {
         self.received.set(self.received.get() + 1);
@@ -457,6 +476,7 @@ impl InputSlot {
                 .set(self.dropped.get() + (header.seq - last - 1));
         }
         self.last_seq.set(Some(header.seq));
+        self.last_publish_ns.set(header.publish_ns);
         if let Ok(mut h) = self.latency.try_borrow_mut() {
             h.record(now.saturating_sub(header.publish_ns));
         }
@@ -622,6 +642,9 @@ impl<'a> Ctx<'a> {
             if let Some(raw) = port.held() {
                 // SAFETY: opened as `FixedKind<M>`; the sample is held until the next receive.
                 let m = unsafe { &*(raw.fixed as *const M) };
+                if slot.consumed_before(m.header()) {
+                    continue;
+                }
                 slot.note_received(m.header(), now);
                 self.note_origin(m.header());
                 f(m);

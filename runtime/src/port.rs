@@ -104,6 +104,11 @@ pub trait OutputPort {
         fill: &mut dyn FnMut(*mut u8, *mut u8, usize),
         stamp: &mut dyn FnMut(&mut Header),
     ) -> Result<(), SendFailure>;
+
+    /// Connects subscribers that appeared since the last send and hands them the history (a
+    /// hot-swap standby gets the latest value of a stream that has not published since it
+    /// subscribed). Called with the statistics, off the step.
+    fn connect_new_subscribers(&self);
 }
 
 /// A send failed.
@@ -562,6 +567,10 @@ impl<S: Service + 'static, M: Message> OutputPort for TypedOutput<S, M, ()> {
         let _ = self.notifier.notify();
         Ok(())
     }
+    fn connect_new_subscribers(&self) {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        let _ = self.publisher.update_connections();
+    }
 }
 
 impl<S: Service + 'static, E, U> OutputPort for TypedOutput<S, [E], U>
@@ -598,6 +607,10 @@ where
         sample.send().map_err(|_| SendFailure::Transport)?;
         let _ = self.notifier.notify();
         Ok(())
+    }
+    fn connect_new_subscribers(&self) {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        let _ = self.publisher.update_connections();
     }
 }
 

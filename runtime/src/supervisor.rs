@@ -22,6 +22,10 @@ use crate::node_main::{
 };
 use crate::stats::NodeStats;
 
+mod swap_job;
+pub use swap_job::{MAX_SWAP_REQUEST_BYTES, request_swap, swap_request_factory};
+use swap_job::{Retiring, Swaps};
+
 /// Lines of a child's output kept to explain a failure.
 const TAIL_LINES: usize = 20;
 
@@ -40,6 +44,8 @@ pub struct RunOptions {
     pub exclude: std::collections::BTreeSet<String>,
     /// Have every node publish its full histograms (`dexflow bench GRAPH`).
     pub bench: bool,
+    /// Swap a node when its executable or config file changes on disk (`dexflow run --watch`).
+    pub watch: bool,
 }
 
 /// Why a run failed.
@@ -99,6 +105,18 @@ struct Supervised {
     tail: Arc<Mutex<VecDeque<String>>>,
     stats: Subscriber<ipc::Service, NodeStats, ()>,
     last_stats: Option<NodeStats>,
+    /// The ports the running operator declares (replaced by a hot swap).
+    description: crate::catalog::OperatorDescription,
+    /// Hot swaps committed.
+    swaps: u32,
+    /// The process a hot swap replaced, until it has exited.
+    retiring: Option<Retiring>,
+    /// A standby of this node that has published its first heartbeat.
+    standby_ready: Option<u32>,
+    /// A standby of this node that has taken over (its statistics say running).
+    standby_running: Option<u32>,
+    /// A swap was rolled back after the old process exited: restart it whatever the policy.
+    restart_after_swap: bool,
 }
 
 fn relay(
@@ -139,44 +157,73 @@ fn describe_exit(code: i32) -> String {
     }
 }
 
+/// The last lines a child printed, for an error message (`whose`: "its", "the replacement's").
+fn tail_text(tail: &Arc<Mutex<VecDeque<String>>>, whose: &str) -> String {
+    // The relay threads may still be reading the last lines of a child that just exited.
+    std::thread::sleep(Duration::from_millis(50));
+    let t = tail
+        .lock()
+        .map(|t| t.iter().cloned().collect::<Vec<_>>())
+        .unwrap_or_default();
+    if t.is_empty() {
+        String::new()
+    } else {
+        format!("; {whose} last output:\n  {}", t.join("\n  "))
+    }
+}
+
+/// Starts one node process for `launch`, relaying its output under `relay_name` into `tail`.
+fn spawn_process(
+    launch: &NodeLaunch,
+    opts: &RunOptions,
+    prefix: &Option<String>,
+    relay_name: &str,
+    tail: &Arc<Mutex<VecDeque<String>>>,
+) -> Result<Child, String> {
+    let json = serde_json::to_string(launch).map_err(|e| e.to_string())?;
+    let mut cmd = match &launch.exe {
+        Some(exe) => Command::new(exe),
+        None => {
+            let mut c = Command::new(&opts.node_exe);
+            c.arg("node");
+            c
+        }
+    };
+    cmd.env(LAUNCH_ENV, json)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    if let Some(p) = prefix {
+        cmd.env(PREFIX_ENV, p);
+    }
+    let mut child = cmd.spawn().map_err(|e| {
+        format!(
+            "cannot start `{}`: {e}",
+            launch
+                .exe
+                .clone()
+                .unwrap_or_else(|| opts.node_exe.display().to_string())
+        )
+    })?;
+    if let Ok(mut t) = tail.lock() {
+        t.clear();
+    }
+    if let Some(out) = child.stdout.take() {
+        relay(relay_name.to_owned(), out, tail.clone(), false);
+    }
+    if let Some(err) = child.stderr.take() {
+        relay(relay_name.to_owned(), err, tail.clone(), true);
+    }
+    Ok(child)
+}
+
 impl Supervised {
     fn spawn(&mut self, opts: &RunOptions, prefix: &Option<String>) -> Result<(), RunError> {
-        let json =
-            serde_json::to_string(&self.launch).map_err(|e| RunError::System(e.to_string()))?;
-        let mut cmd = match &self.launch.exe {
-            Some(exe) => Command::new(exe),
-            None => {
-                let mut c = Command::new(&opts.node_exe);
-                c.arg("node");
-                c
-            }
-        };
-        cmd.env(LAUNCH_ENV, json)
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped());
-        if let Some(p) = prefix {
-            cmd.env(PREFIX_ENV, p);
-        }
-        let mut child = cmd.spawn().map_err(|e| RunError::NotReady {
-            node: self.launch.node.clone(),
-            why: format!(
-                "cannot start `{}`: {e}",
-                self.launch
-                    .exe
-                    .clone()
-                    .unwrap_or_else(|| opts.node_exe.display().to_string())
-            ),
-        })?;
-        if let Ok(mut t) = self.tail.lock() {
-            t.clear();
-        }
-        if let Some(out) = child.stdout.take() {
-            relay(self.launch.node.clone(), out, self.tail.clone(), false);
-        }
-        if let Some(err) = child.stderr.take() {
-            relay(self.launch.node.clone(), err, self.tail.clone(), true);
-        }
+        let child = spawn_process(&self.launch, opts, prefix, &self.launch.node, &self.tail)
+            .map_err(|why| RunError::NotReady {
+                node: self.launch.node.clone(),
+                why,
+            })?;
         self.pid = child.id();
         self.child = Some(child);
         self.state = supervised_state::STARTING;
@@ -188,23 +235,20 @@ impl Supervised {
     }
 
     fn tail_text(&self) -> String {
-        // The relay threads may still be reading the last lines of a child that just exited.
-        std::thread::sleep(Duration::from_millis(50));
-        let t = self
-            .tail
-            .lock()
-            .map(|t| t.iter().cloned().collect::<Vec<_>>())
-            .unwrap_or_default();
-        if t.is_empty() {
-            String::new()
-        } else {
-            format!("; its last output:\n  {}", t.join("\n  "))
-        }
+        tail_text(&self.tail, "its")
     }
 
     fn poll_stats(&mut self) {
         while let Ok(Some(s)) = self.stats.receive() {
             let s = *s.payload();
+            if s.state == crate::stats::node_state::STANDBY {
+                self.standby_ready = Some(s.pid);
+                continue;
+            }
+            if s.pid != self.pid && s.state == crate::stats::node_state::RUNNING {
+                self.standby_running = Some(s.pid);
+                continue;
+            }
             if s.pid == self.pid && self.pid != 0 {
                 self.ready = true;
                 if self.state == supervised_state::STARTING {
@@ -271,6 +315,7 @@ pub fn run(graph: &CheckedGraph, opts: &RunOptions) -> Result<RunSummary, RunErr
     }
     let control = control::control_port_factory(&node, name).map_err(RunError::System)?;
     let server = control.server_builder().create().map_err(|e| sys(&e))?;
+    let mut swaps = Swaps::new(&node, name).map_err(RunError::System)?;
 
     let mut nodes: BTreeMap<String, Supervised> = BTreeMap::new();
     for (id, launch) in launches {
@@ -279,6 +324,11 @@ pub fn run(graph: &CheckedGraph, opts: &RunOptions) -> Result<RunSummary, RunErr
             .subscriber_builder()
             .create()
             .map_err(|e| sys(&e))?;
+        let description = graph
+            .nodes
+            .get(&id)
+            .map(|c| c.description.clone())
+            .unwrap_or_default();
         nodes.insert(
             id,
             Supervised {
@@ -296,11 +346,18 @@ pub fn run(graph: &CheckedGraph, opts: &RunOptions) -> Result<RunSummary, RunErr
                 tail: Arc::new(Mutex::new(VecDeque::new())),
                 stats,
                 last_stats: None,
+                description,
+                swaps: 0,
+                retiring: None,
+                standby_ready: None,
+                standby_running: None,
+                restart_after_swap: false,
             },
         );
     }
 
-    let result = supervise(&node, &server, &mut nodes, opts, &prefix, name);
+    let result = supervise(&node, &server, &mut swaps, &mut nodes, opts, &prefix, name);
+    swaps.abandon();
     shutdown(&node, &mut nodes);
     let summary = RunSummary {
         stats: nodes
@@ -310,6 +367,7 @@ pub fn run(graph: &CheckedGraph, opts: &RunOptions) -> Result<RunSummary, RunErr
         restarts: nodes.iter().map(|(k, n)| (k.clone(), n.restarts)).collect(),
     };
     drop(server);
+    drop(swaps);
     drop(control);
     drop(nodes);
     sweep(&node);
@@ -324,6 +382,7 @@ type ControlServer =
 fn supervise(
     node: &Node<ipc::Service>,
     server: &ControlServer,
+    swaps: &mut Swaps,
     nodes: &mut BTreeMap<String, Supervised>,
     opts: &RunOptions,
     prefix: &Option<String>,
@@ -378,9 +437,13 @@ fn supervise(
         );
     }
     let started = Instant::now();
+    let mut watch = opts.watch.then(|| Watch::new(nodes));
     loop {
         if STOP.load(Ordering::Relaxed) {
             return Ok(());
+        }
+        if let Some(w) = watch.as_mut() {
+            w.poll(node, swaps, nodes, opts);
         }
         if opts.duration.is_some_and(|d| started.elapsed() >= d) {
             return Ok(());
@@ -388,7 +451,40 @@ fn supervise(
         if answer_control(server, nodes, graph) {
             return Ok(());
         }
+        swaps.accept(node, nodes, opts);
+        for n in nodes.values_mut() {
+            n.poll_stats();
+        }
+        // Swap reports are read before exits: an old node exits right after its GO.
+        swaps.advance(node, nodes, opts, prefix);
         let mut exited = false;
+        for n in nodes.values_mut() {
+            if let Some(r) = n.retiring.as_mut() {
+                match r.child.try_wait() {
+                    Ok(Some(status)) => {
+                        let code = exit_code(status);
+                        if code != 0 {
+                            eprintln!(
+                                "dexflow: the retired process of `{}` (pid {}) {}",
+                                n.launch.node,
+                                r.pid,
+                                describe_exit(code)
+                            );
+                        }
+                        n.retiring = None;
+                        exited = true;
+                    }
+                    Ok(None) if r.since.elapsed() > Duration::from_secs(5) => {
+                        eprintln!(
+                            "dexflow: the retired process of `{}` (pid {}) did not exit within 5 s of its handover; killing it",
+                            n.launch.node, r.pid
+                        );
+                        let _ = r.child.kill();
+                    }
+                    _ => {}
+                }
+            }
+        }
         for n in nodes.values_mut() {
             n.poll_stats();
             // A restarted node is held to its ready timeout like a first start: one that hangs
@@ -406,6 +502,11 @@ fn supervise(
                 );
                 signal(n.pid, libc::SIGKILL);
             }
+            // A node being swapped is the swap's to judge: an exit after GO is a retirement,
+            // one before it rolls the swap back first (std keeps the status for later).
+            if swaps.busy(&n.launch.node) {
+                continue;
+            }
             if let Some(status) = n.child.as_mut().and_then(|c| c.try_wait().ok().flatten()) {
                 exited = true;
                 let code = exit_code(status);
@@ -415,7 +516,7 @@ fn supervise(
                     RestartPolicy::Never => false,
                     RestartPolicy::OnFailure => code != 0,
                     RestartPolicy::Always => true,
-                };
+                } || std::mem::take(&mut n.restart_after_swap);
                 if !restart {
                     n.state = supervised_state::EXITED;
                     if code != 0 {
@@ -501,6 +602,17 @@ fn answer_control(
 fn shutdown(node: &Node<ipc::Service>, nodes: &mut BTreeMap<String, Supervised>) {
     // The recorder goes last, so it keeps what the others sent until they stopped, and it gets
     // longer: it may have a queue of samples to write.
+    for n in nodes.values_mut() {
+        if let Some(mut r) = n.retiring.take() {
+            signal(r.pid, libc::SIGTERM);
+            let deadline = Instant::now() + Duration::from_secs(3);
+            while matches!(r.child.try_wait(), Ok(None)) && Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            let _ = r.child.kill();
+            let _ = r.child.wait();
+        }
+    }
     let is_recorder = |n: &Supervised| n.launch.operator == crate::record::recorder::RECORDER_KIND;
     stop_some(nodes, |n| !is_recorder(n), Duration::from_secs(3));
     stop_some(nodes, is_recorder, Duration::from_secs(60));
@@ -550,5 +662,119 @@ fn stop_some(
             break;
         }
         std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// `dexflow run --watch`: the executables and config files of the nodes, polled every 250 ms; a
+/// settled change becomes a swap request like `dexflow swap`'s (same checks, same rollback).
+struct Watch {
+    files: crate::watch::FileWatch,
+    next: Instant,
+    /// Changes that came while their node was being swapped, applied after (the latest only).
+    waiting: BTreeMap<String, crate::swap::SwapRequest>,
+}
+
+impl Watch {
+    fn new(nodes: &BTreeMap<String, Supervised>) -> Self {
+        use crate::watch::Watched;
+        let mut files = crate::watch::FileWatch::new();
+        let mut listed = Vec::new();
+        for (id, n) in nodes {
+            if n.launch.operator == crate::record::recorder::RECORDER_KIND {
+                continue;
+            }
+            if let Some(exe) = &n.launch.exe {
+                files.add(id, std::path::Path::new(exe), Watched::Executable);
+                listed.push(exe.clone());
+            }
+            if let Some(c) = &n.launch.config_file {
+                files.add(id, std::path::Path::new(c), Watched::Config);
+                listed.push(c.clone());
+            }
+        }
+        if listed.is_empty() {
+            eprintln!(
+                "dexflow: --watch: no node has an `exe:` or a `config_file:`; nothing to watch"
+            );
+        } else {
+            eprintln!("dexflow: --watch: watching {}", listed.join(", "));
+        }
+        Self {
+            files,
+            next: Instant::now(),
+            waiting: BTreeMap::new(),
+        }
+    }
+
+    fn poll(
+        &mut self,
+        iox: &Node<ipc::Service>,
+        swaps: &mut Swaps,
+        nodes: &BTreeMap<String, Supervised>,
+        opts: &RunOptions,
+    ) {
+        if Instant::now() < self.next {
+            return;
+        }
+        self.next = Instant::now() + Duration::from_millis(250);
+        for c in self.files.poll() {
+            let mut request = crate::swap::SwapRequest {
+                node: c.key.clone(),
+                origin: "watch".into(),
+                ..Default::default()
+            };
+            match c.what {
+                crate::watch::Watched::Executable => {
+                    request.exe = Some(c.path.display().to_string());
+                }
+                crate::watch::Watched::Config => match crate::swap::read_config_file(&c.path) {
+                    Ok(v) => {
+                        request.config = Some(v);
+                        request.config_file = Some(c.path.display().to_string());
+                    }
+                    Err(e) => {
+                        eprintln!(
+                            "dexflow: --watch: {e}; `{}` not swapped, it keeps running",
+                            c.key
+                        );
+                        continue;
+                    }
+                },
+            }
+            // A node with both files keeps the other one as it is now.
+            if let Some(old) = self.waiting.remove(&c.key) {
+                request.exe = request.exe.or(old.exe);
+                if request.config.is_none() {
+                    request.config = old.config;
+                    request.config_file = old.config_file;
+                }
+            }
+            eprintln!(
+                "dexflow: --watch: {} changed; swapping `{}`",
+                c.path.display(),
+                c.key
+            );
+            self.waiting.insert(c.key, request);
+        }
+        let ready: Vec<String> = self
+            .waiting
+            .keys()
+            // A node restarting or starting gets its change once it runs again.
+            .filter(|k| {
+                !swaps.busy(k)
+                    && nodes.get(*k).is_some_and(|n| {
+                        n.retiring.is_none()
+                            && n.ready
+                            && n.child.is_some()
+                            && n.state == control::supervised_state::RUNNING
+                    })
+            })
+            .cloned()
+            .collect();
+        for k in ready {
+            if let Some(r) = self.waiting.remove(&k) {
+                swaps.start(iox, nodes, opts, r, None);
+            }
+        }
     }
 }

@@ -829,6 +829,50 @@ where
     assert_eq!(sink.operator().seen.last(), Some(&(12, 1, 13)));
 }
 
+/// A replacement subscribes while the old node still runs, so its queue holds samples the old
+/// node has already processed (and the edge's history sample): it skips exactly those, and
+/// processes everything published after the old node's last receive.
+fn a_replacement_skips_what_the_node_it_replaces_consumed<S: Transport>(tag: &str)
+where
+    Listener<S>: SynchronousMultiplexing,
+{
+    let g = format!("skip-{tag}");
+    let cfg = config(&g);
+    let svc = format!("dexflow/{g}/src/pose");
+    let mut src =
+        Host::<S, Counter<1>>::launch(launch(&g, "src", &[], &[("pose", &svc, 0)]), &cfg).unwrap();
+    let sink_launch = launch(&g, "sink", &[("pose", &svc, None)], &[]);
+    let mut old = Host::<S, Queued>::launch(sink_launch.clone(), &cfg).unwrap();
+    let t = |k: u64| 1_000_000 + k * 50_000_000;
+    for k in 0..4 {
+        src.step_at(t(k)).unwrap();
+        old.step_at(t(k) + 1_000).unwrap();
+    }
+    let mut new = Host::<S, Queued>::launch(sink_launch, &cfg).unwrap();
+    for k in 4..7 {
+        src.step_at(t(k)).unwrap();
+        old.step_at(t(k) + 1_000).unwrap();
+    }
+    // Published after the old node's last receive: the replacement's to process.
+    src.step_at(t(7)).unwrap();
+    src.step_at(t(8)).unwrap();
+    new.take_over(old.hand_over(None).unwrap(), false).unwrap();
+    let old_seen: Vec<u64> = old.operator().seen.iter().map(|s| s.0).collect();
+    drop(old);
+    new.step_at(t(8) + 1_000).unwrap();
+    src.step_at(t(9)).unwrap();
+    new.step_at(t(9) + 1_000).unwrap();
+    let new_seen: Vec<u64> = new.operator().seen.iter().map(|s| s.0).collect();
+    assert_eq!(old_seen, (0..7).collect::<Vec<_>>());
+    assert_eq!(
+        new_seen,
+        [7, 8, 9],
+        "each sample processed once, by one of the two"
+    );
+    let s = new.stats();
+    assert_eq!((s.inputs[0].received, s.inputs[0].dropped), (3, 0));
+}
+
 #[test]
 fn a_schedule_handed_over_continues_on_the_same_grid() {
     let mut old = Periodic::from_rate(7_000, 20.0).unwrap();
@@ -872,4 +916,5 @@ both_backends!(
     periodic_overruns_are_misses_and_skipped_ticks_are_counted,
     handles_of_another_declaration_are_refused,
     swap_continues_every_sequence_number_and_the_state,
+    a_replacement_skips_what_the_node_it_replaces_consumed,
 );

@@ -1395,3 +1395,105 @@ fn record_section_names_real_streams_and_sane_sizes() {
     ]);
     assert!(g.spec.record.as_ref().unwrap().records("a/count"));
 }
+
+// ---------------------------------------------------------------------------------------------
+// `config_file:`.
+
+#[test]
+fn invalid_config_in_a_config_file_is_reported_there() {
+    let dir = std::env::temp_dir().join(format!(
+        "dexflow-graph-check-{}-config-file",
+        std::process::id()
+    ));
+    std::fs::create_dir_all(dir.join("configs")).unwrap();
+    let write = |name: &str, content: &str| std::fs::write(dir.join(name), content).unwrap();
+    write(
+        "configs/log.yaml",
+        "prefix: x\nlevels:\n  - { name: low, threshold: 0.1 }\n  - { name: high, threshold: high }\n",
+    );
+    write(
+        "configs/counter.json",
+        "{\n  \"start\": 1,\n  \"strat\": 2\n}\n",
+    );
+    write("configs/empty.yaml", "");
+    let graph = dir.join("g.yaml");
+    write(
+        "g.yaml",
+        &text(&[
+            "graph: g",
+            "nodes:",
+            "  c: { operator: source.counter, rate_hz: 1, config_file: configs/counter.json }",
+            "  s: { operator: transform.scale, inputs: { x: c/count }, config_file: configs/empty.yaml }",
+            "  l: { operator: sink.log, inputs: { value: s/y }, config_file: configs/log.yaml }",
+            "  m: { operator: merge.add, inputs: { a: c/count }, config: { weights: x } }",
+        ]),
+    );
+    let all = check_file(&graph, &TestCatalog).unwrap_err();
+    let got: Vec<(PathBuf, usize, usize, &str)> = all
+        .iter()
+        .map(|d| (d.file.clone(), d.line, d.col, d.message.as_str()))
+        .collect();
+    let want = [
+        (
+            dir.join("configs/counter.json"),
+            3,
+            3,
+            "invalid config for `source.counter` of node `c` at `strat`: unknown field `strat`",
+        ),
+        (
+            dir.join("configs/empty.yaml"),
+            1,
+            1,
+            "invalid config for `transform.scale` of node `s`: missing field `factor`",
+        ),
+        (
+            dir.join("configs/log.yaml"),
+            4,
+            30,
+            "invalid config for `sink.log` of node `l` at `levels[1].threshold`: invalid type: string \"high\"",
+        ),
+        // An inline config is still reported in the graph file.
+        (
+            graph.clone(),
+            6,
+            72,
+            "invalid config for `merge.add` at `config.weights`: invalid type: string \"x\"",
+        ),
+    ];
+    assert_eq!(got, want, "\n{}", render_diagnostics(&all));
+    assert_eq!(all[0].help.as_deref(), Some("expected `start` or `step`"));
+
+    // Fixed, the graph checks and the plan carries the config file's absolute path.
+    write("configs/counter.json", "{ \"start\": 1, \"step\": 2 }\n");
+    write("configs/empty.yaml", "factor: 2.5\n");
+    write(
+        "configs/log.yaml",
+        "levels:\n  - { name: high, threshold: 0.9 }\n",
+    );
+    write(
+        "g.yaml",
+        &text(&[
+            "graph: g",
+            "nodes:",
+            "  c: { operator: source.counter, rate_hz: 1, config_file: configs/counter.json }",
+            "  s: { operator: transform.scale, inputs: { x: c/count }, config_file: configs/empty.yaml }",
+            "  l: { operator: sink.log, inputs: { value: s/y }, config_file: configs/log.yaml }",
+        ]),
+    );
+    let g =
+        check_file(&graph, &TestCatalog).unwrap_or_else(|e| panic!("{}", render_diagnostics(&e)));
+    let counter = std::path::absolute(dir.join("configs/counter.json")).unwrap();
+    assert_eq!(g.nodes["c"].config_file.as_deref(), Some(counter.as_path()));
+    assert_eq!(g.spec.nodes["s"].config["factor"], 2.5);
+    let plan = dexflow_runtime::launch::plan(&g);
+    assert_eq!(
+        plan["c"].config_file.as_deref(),
+        Some(counter.display().to_string().as_str())
+    );
+    assert_eq!(
+        plan["c"].config,
+        serde_json::json!({ "start": 1, "step": 2 })
+    );
+    assert_eq!(plan["l"].config["levels"][0]["threshold"], 0.9);
+    std::fs::remove_dir_all(&dir).unwrap();
+}

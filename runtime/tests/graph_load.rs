@@ -587,3 +587,313 @@ fn partial_load_fails_only_without_a_document() {
     assert!(partial.diagnostics().is_empty() && partial.unloaded_nodes().is_empty());
     assert_eq!(partial.spec, strict.spec);
 }
+
+// ---------------------------------------------------------------------------------------------
+// `config_file:`: a node's config in a file of its own.
+
+/// Writes `files` (path relative to `dir`, content) under `dir`, creating folders.
+fn write_files(dir: &Path, files: &[(&str, &str)]) {
+    for (name, content) in files {
+        let path = dir.join(name);
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::fs::write(path, content).unwrap();
+    }
+}
+
+#[test]
+fn config_file_loads_to_the_same_config_as_inline() {
+    let dir = temp_dir("config-file");
+    let inline = load_str(
+        &dir.join("graphs/inline.yaml"),
+        &text(&[
+            "graph: g",
+            "nodes:",
+            "  cam:",
+            "    operator: capture.sim",
+            "    rate_hz: 30",
+            "    config:",
+            "      width: 1280",
+            "      gains: [0.5, -1, 2e3]",
+            "      roi: { x: 0, label: \"front\", on: true }",
+        ]),
+    )
+    .unwrap();
+    let want = &inline.spec.nodes["cam"].config;
+    assert_eq!(want["gains"][2], 2000.0);
+    assert!(inline.config_file("cam").is_none());
+
+    write_files(
+        &dir,
+        &[
+            (
+                "graphs/configs/cam.yaml",
+                "# the front camera\nwidth: 1280\ngains: [0.5, -1, 2e3]\nroi:\n  x: 0\n  label: front\n  on: true\n",
+            ),
+            (
+                "graphs/configs/cam.json",
+                "{\n\t\"width\": 1280,\n\t\"gains\": [0.5, -1, 2e3],\n\t\"roi\": {\"x\":0,\"label\":\"front\",\"on\":true}\n}\n",
+            ),
+            ("graphs/configs/empty.yaml", "# nothing to set\n"),
+            (
+                "graphs/g.yaml",
+                &text(&[
+                    "graph: g",
+                    "nodes:",
+                    "  cam: { operator: capture.sim, rate_hz: 30, config_file: configs/cam.yaml }",
+                    "  json: { operator: capture.sim, rate_hz: 30, config_file: configs/cam.json }",
+                    "  plain: { operator: capture.sim, rate_hz: 30, config_file: configs/empty.yaml }",
+                ]),
+            ),
+        ],
+    );
+    let graph = dir.join("graphs/g.yaml");
+    let g = load_file(&graph).unwrap_or_else(|e| panic!("{}", render(&e)));
+    assert_eq!(&g.spec.nodes["cam"].config, want);
+    assert_eq!(&g.spec.nodes["json"].config, want);
+    // An empty file is no config, as no `config:` is.
+    assert_eq!(g.spec.nodes["plain"].config, serde_json::Value::Null);
+    assert_eq!(
+        g.spec.nodes["cam"].config_file.as_deref(),
+        Some("configs/cam.yaml")
+    );
+
+    // Relative to the graph file's folder, not to the working directory.
+    let file = g.config_file("cam").unwrap();
+    assert_eq!(file.path, dir.join("graphs/configs/cam.yaml"));
+    assert!(file.absolute.is_absolute(), "{}", file.absolute.display());
+    assert_eq!(
+        std::fs::canonicalize(&file.absolute).unwrap(),
+        std::fs::canonicalize(&file.path).unwrap()
+    );
+    assert!(file.text.starts_with("# the front camera"));
+    // Positions inside the config file, for the checker.
+    assert_eq!(file.position(&[k("roi"), k("label")]), (6, 10));
+    assert_eq!(file.key_position(&[k("roi"), k("label")]), (6, 3));
+    assert_eq!(
+        g.config_file("json")
+            .unwrap()
+            .position(&[k("gains"), Index(1)]),
+        (3, 17)
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn config_and_config_file_together_is_an_error_naming_both() {
+    let lines = [
+        "graph: g",
+        "nodes:",
+        "  cam:",
+        "    operator: capture.sim",
+        "    rate_hz: 30",
+        "    config: { width: 1 }",
+        "    config_file: cam.yaml",
+        "  ok: { operator: capture.sim, rate_hz: 1 }",
+    ];
+    let d = single(
+        &lines,
+        (3, 3),
+        "node `cam` has both `config` and `config_file`",
+    );
+    let help = d.help.as_deref().unwrap();
+    assert!(
+        help.starts_with("keep one: `config` holds") && help.contains("`config_file` names"),
+        "{help}"
+    );
+    let g = load_str_partial(Path::new("g.yaml"), &text(&lines)).unwrap();
+    assert_eq!(g.unloaded_nodes().iter().collect::<Vec<_>>(), ["cam"]);
+    assert!(g.spec.nodes.contains_key("ok"));
+}
+
+#[test]
+fn unreadable_config_file_names_the_path_and_the_node() {
+    let dir = temp_dir("config-file-missing");
+    std::fs::create_dir_all(dir.join("graphs/configs")).unwrap();
+    let graph = dir.join("graphs/g.yaml");
+    let t = text(&[
+        "graph: g",
+        "nodes:",
+        "  cam: { operator: capture.sim, rate_hz: 30, config_file: configs/nope.yaml }",
+        "  dir: { operator: capture.sim, rate_hz: 30, config_file: configs }",
+        "  blank: { operator: capture.sim, rate_hz: 30, config_file: \"\" }",
+        "  ok: { operator: capture.sim, rate_hz: 30 }",
+        "  typo: { operator: capture.sim, rat: 30, config_file: configs/gone.yaml }",
+    ]);
+    std::fs::write(&graph, &t).unwrap();
+    let all = load_file(&graph).unwrap_err();
+    assert_eq!(all.len(), 5, "{}", render(&all));
+    let positions: Vec<(usize, usize)> = all.iter().map(|d| (d.line, d.col)).collect();
+    assert_eq!(
+        positions,
+        [(3, 59), (4, 59), (5, 61), (7, 34), (7, 56)],
+        "{}",
+        render(&all)
+    );
+    assert!(all.iter().all(|d| d.file == graph), "{}", render(&all));
+
+    let missing = dir.join("graphs/configs/nope.yaml");
+    assert!(
+        all[0].message.starts_with(&format!(
+            "cannot read config file `{}` of node `cam`: ",
+            missing.display()
+        )),
+        "{}",
+        all[0]
+    );
+    assert_eq!(
+        all[0].help.as_deref(),
+        Some(
+            format!(
+                "`config_file` is a YAML or JSON file, relative to the graph file's folder (`{}`)",
+                dir.join("graphs").display()
+            )
+            .as_str()
+        )
+    );
+    assert!(
+        all[1].message.starts_with(&format!(
+            "cannot read config file `{}` of node `dir`: ",
+            dir.join("graphs/configs").display()
+        )),
+        "{}",
+        all[1]
+    );
+    assert_eq!(all[2].message, "`config_file` of node `blank` is empty");
+    // An error in another field of the node does not hide the config file's.
+    assert_eq!(all[3].message, "unknown field `rat`");
+    assert!(
+        all[4].message.starts_with("cannot read config file `")
+            && all[4].message.contains("gone.yaml` of node `typo`: "),
+        "{}",
+        all[4]
+    );
+
+    let g = load_file_partial(&graph).unwrap();
+    let unloaded: Vec<&String> = g.unloaded_nodes().iter().collect();
+    assert_eq!(unloaded, ["blank", "cam", "dir", "typo"]);
+    assert!(g.spec.nodes.contains_key("ok"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn errors_in_a_config_file_are_reported_at_its_own_lines() {
+    let dir = temp_dir("config-file-errors");
+    write_files(
+        &dir,
+        &[
+            ("graphs/cam.yaml", "width: 640\nheight: 480\nmode: a: b\n"),
+            (
+                "graphs/cam.json",
+                "{\n  \"width\": 640,\n  \"height\": 480\n  \"fps\": 30\n}\n",
+            ),
+            ("graphs/gain.yaml", "gain: .inf\nbias: 1\ngain: 2\n"),
+        ],
+    );
+    let graph = dir.join("graphs/g.yaml");
+    std::fs::write(
+        &graph,
+        text(&[
+            "graph: g",
+            "nodes:",
+            "  cam: { operator: capture.sim, rate_hz: 30, config_file: cam.yaml }",
+            "  json: { operator: capture.sim, rate_hz: 30, config_file: cam.json }",
+            "  gain: { operator: capture.sim, rate_hz: 30, config_file: gain.yaml }",
+            "  other: { operator: capture.sim, rate: 30 }",
+        ]),
+    )
+    .unwrap();
+    let all = load_file(&graph).unwrap_err();
+    let summary: Vec<(PathBuf, usize, usize)> = all
+        .iter()
+        .map(|d| (d.file.clone(), d.line, d.col))
+        .collect();
+    let cam = dir.join("graphs/cam.yaml");
+    let json = dir.join("graphs/cam.json");
+    let gain = dir.join("graphs/gain.yaml");
+    // Every error at once, each in its own file, sorted by file then position.
+    assert_eq!(all.len(), 5, "{}", render(&all));
+    // The missing `,` after `480` is found at the next entry (where the parser notices it).
+    assert_eq!(
+        (&summary[0].0, summary[0].1),
+        (&json, 4),
+        "{}",
+        render(&all)
+    );
+    assert_eq!(summary[1].0, cam);
+    assert_eq!(summary[1].1, 3, "{}", render(&all));
+    assert_eq!(summary[2], (graph.clone(), 6, 35), "{}", render(&all));
+    assert_eq!(summary[3], (gain.clone(), 1, 7), "{}", render(&all));
+    assert_eq!(summary[4], (gain.clone(), 3, 1), "{}", render(&all));
+
+    // The YAML syntax error names the config file, its line, and the node.
+    let rendered = all[1].to_string();
+    assert!(
+        rendered.starts_with(&format!(
+            "{}:3:{}: error: config file of node `cam`: invalid YAML: mapping values are not allowed",
+            cam.display(),
+            all[1].col
+        )),
+        "{rendered}"
+    );
+    assert!(
+        all[0]
+            .message
+            .starts_with("config file of node `json`: invalid YAML: "),
+        "{}",
+        all[0]
+    );
+    assert_eq!(all[2].message, "unknown field `rate`");
+    assert_eq!(
+        all[3].message,
+        "config file of node `gain`: `.inf` cannot be stored here: JSON values have no infinity or NaN"
+    );
+    assert_eq!(
+        all[4].message,
+        "config file of node `gain`: duplicate key `gain` (first defined at 1:1)"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn config_files_that_are_not_text_or_too_large() {
+    let dir = temp_dir("config-file-bytes");
+    std::fs::write(dir.join("bad.yaml"), b"width: 640\nmode: \xff\n").unwrap();
+    let big = format!("a: 1\n#{}\n", "x".repeat(MAX_FILE_BYTES));
+    std::fs::write(dir.join("big.yaml"), big).unwrap();
+    let graph = dir.join("g.yaml");
+    std::fs::write(
+        &graph,
+        text(&[
+            "graph: g",
+            "nodes:",
+            "  bad: { operator: capture.sim, rate_hz: 30, config_file: bad.yaml }",
+            "  big: { operator: capture.sim, rate_hz: 30, config_file: big.yaml }",
+        ]),
+    )
+    .unwrap();
+    let all = load_file(&graph).unwrap_err();
+    let got: Vec<(PathBuf, usize, usize, &str)> = all
+        .iter()
+        .map(|d| (d.file.clone(), d.line, d.col, d.message.as_str()))
+        .collect();
+    assert_eq!(
+        got,
+        [
+            (
+                dir.join("bad.yaml"),
+                2,
+                7,
+                "config file of node `bad`: the file is not valid UTF-8 text"
+            ),
+            (
+                dir.join("big.yaml"),
+                1,
+                1,
+                "config file of node `big`: the file is larger than 4 MiB"
+            ),
+        ],
+        "{}",
+        render(&all)
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

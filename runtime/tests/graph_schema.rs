@@ -111,12 +111,22 @@ fn output_is_deterministic_and_has_the_graph_file_properties() {
         "restart",
         "ready_timeout_s",
         "config",
+        "config_file",
     ] {
         assert!(
             node["properties"].get(field).is_some(),
             "missing NodeSpec property {field}"
         );
     }
+    assert_eq!(
+        node["properties"]["config_file"]["type"],
+        serde_json::json!(["string", "null"])
+    );
+    // A node may not have both `config` and `config_file`.
+    assert_eq!(
+        node["not"],
+        serde_json::json!({ "required": ["config", "config_file"] })
+    );
 }
 
 #[test]

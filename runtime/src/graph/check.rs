@@ -41,6 +41,8 @@ pub struct CheckedNode {
     pub description: OperatorDescription,
     /// For `exe:` nodes, the resolved absolute path of the executable.
     pub exe: Option<PathBuf>,
+    /// For nodes with `config_file:`, the absolute path of the config file.
+    pub config_file: Option<PathBuf>,
     /// The host the node runs on (`local` when the graph declares no hosts).
     pub host: String,
 }
@@ -155,6 +157,7 @@ pub fn check(graph: &LoadedGraph, catalog: &dyn Catalog) -> Result<CheckedGraph,
             let node = CheckedNode {
                 description: described.remove(id.as_str()).unwrap_or_default(),
                 exe: exes.remove(id.as_str()),
+                config_file: graph.config_file(id).map(|f| f.absolute.clone()),
                 host: hosts
                     .get(id.as_str())
                     .cloned()
@@ -453,24 +456,35 @@ impl<'g> Checker<'g> {
         }
     }
 
+    /// A config the operator refused, at the position in the graph file's `config:`, or in the
+    /// node's config file when it has one.
     fn config_error(&mut self, id: &str, what: &str, e: &ConfigError) {
-        let mut path = node_path(id, &["config"]);
+        let graph = self.graph;
+        let from_file = graph.config_file(id);
+        let (file, doc, mut path) = match from_file {
+            Some(f) => (f.path.as_path(), f.document(), Vec::new()),
+            None => (
+                graph.file.as_path(),
+                graph.document(),
+                node_path(id, &["config"]),
+            ),
+        };
         path.extend(e.path.iter().cloned());
         // An unknown field is best shown at its key, whether the path ends at the key or at the
         // map that holds it.
-        let mut at = self.at(&path);
+        let mut at = doc.position(&path);
         if let Some(field) = e
             .message
             .strip_prefix("unknown field `")
             .and_then(|r| r.split('`').next())
         {
             if path.last() == Some(&PathSegment::Key(field.to_owned())) {
-                at = self.key_at(&path);
+                at = doc.key_position(&path);
             } else {
                 let mut inner = path.clone();
                 inner.push(key(field));
-                if self.graph.document().get(&inner).is_some() {
-                    at = self.key_at(&inner);
+                if doc.get(&inner).is_some() {
+                    at = doc.key_position(&inner);
                 }
             }
         }
@@ -478,18 +492,23 @@ impl<'g> Checker<'g> {
             Some((m, exp)) => (m.to_owned(), Some(format!("expected {exp}"))),
             None => (e.message.clone(), None),
         };
-        let field = if e.path.is_empty() {
-            String::new()
-        } else {
-            format!(" at `config.{}`", path_text(&e.path))
+        let message = match (from_file, e.path.is_empty()) {
+            (None, true) => format!("invalid config for `{what}`: {message}"),
+            (None, false) => format!(
+                "invalid config for `{what}` at `config.{}`: {message}",
+                path_text(&e.path)
+            ),
+            (Some(_), true) => format!("invalid config for `{what}` of node `{id}`: {message}"),
+            (Some(_), false) => format!(
+                "invalid config for `{what}` of node `{id}` at `{}`: {message}",
+                path_text(&e.path)
+            ),
         };
-        let d = self
-            .graph
-            .diagnostic(at, format!("invalid config for `{what}`{field}: {message}"));
         let help = help.unwrap_or_else(|| {
             format!("see the config schema of `{what}` in schemas/graph.schema.json")
         });
-        self.diags.push(d.with_help(help));
+        self.diags
+            .push(Diagnostic::new(file, at.pair(), message).with_help(help));
     }
 
     /// Inputs against the declared ports, `from` against the producers, types and deadlines.

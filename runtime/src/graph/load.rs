@@ -8,6 +8,13 @@
 //! with any error in it is left out of [`LoadedGraph::spec`] and listed in
 //! [`LoadedGraph::unloaded_nodes`] instead. [`load_str`] and [`load_file`] accept only a graph
 //! without any error.
+//!
+//! A node's configuration is either inline (`config:`) or in a file of its own
+//! (`config_file: cam.yaml`, YAML or JSON, relative to the graph file's folder). The loader reads
+//! such a file into [`NodeSpec::config`], so everything downstream sees one config value either
+//! way; errors in the file's text are reported at its own line and column, and the file's
+//! positioned tree is kept ([`LoadedGraph::config_file`]) so the checker can report config
+//! errors there too.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt;
@@ -20,7 +27,7 @@ use serde::de::{self, DeserializeSeed, Visitor};
 use super::check::{MAX_QUEUE, MAX_RATE_HZ, MIN_RATE_HZ};
 use super::diagnostic::{Diagnostic, backticked, sort_diagnostics};
 use super::spec::{GraphFile, HostSpec, InputSpec, NodeSpec};
-use super::yaml::{self, Document, Entry, Node, Pos, Resolved, Value};
+use super::yaml::{self, Document, Entry, FileKind, Node, Pos, Resolved, Value};
 use crate::catalog::PathSegment;
 
 /// Largest graph file accepted (4 MiB).
@@ -44,6 +51,39 @@ pub struct LoadedGraph {
     index: Document,
     diagnostics: Vec<Diagnostic>,
     unloaded: Unloaded,
+    config_files: BTreeMap<String, ConfigFile>,
+}
+
+/// A node's `config_file:`, read and parsed: where it is and where every value of it is.
+#[derive(Debug, Clone)]
+pub struct ConfigFile {
+    /// The file as diagnostics name it: the graph file's folder joined with `config_file:`.
+    pub path: PathBuf,
+    /// The same file as an absolute path (symbolic links are kept, not resolved, so that a
+    /// watcher of this path sees a link that is pointed elsewhere).
+    pub absolute: PathBuf,
+    /// The whole text.
+    pub text: String,
+    index: Document,
+}
+
+impl ConfigFile {
+    /// `(line, col)` in this file of the deepest element of `path` (a path inside the config
+    /// value, without `config`) that exists; see [`LoadedGraph::position`].
+    pub fn position(&self, path: &[PathSegment]) -> (usize, usize) {
+        self.index.position(path).pair()
+    }
+
+    /// Like [`ConfigFile::position`], but the position of the key itself when `path` exists
+    /// and ends in a map key.
+    pub fn key_position(&self, path: &[PathSegment]) -> (usize, usize) {
+        self.index.key_position(path).pair()
+    }
+
+    /// The positioned YAML tree; its root is the config value.
+    pub fn document(&self) -> &Document {
+        &self.index
+    }
 }
 
 /// What is in the text but not in a partial spec.
@@ -123,6 +163,27 @@ impl LoadedGraph {
     pub fn field_failed(&self, name: &str) -> bool {
         self.unloaded.fields.contains(name)
     }
+
+    /// The config file of node `node`, when it loaded and has `config_file:` (its content is
+    /// then the node's `config` in `spec`).
+    ///
+    /// ```
+    /// use dexflow_runtime::graph::load_file;
+    ///
+    /// let dir = std::env::temp_dir().join(format!("dexflow-doc-config-file-{}", std::process::id()));
+    /// std::fs::create_dir_all(&dir).unwrap();
+    /// std::fs::write(dir.join("cam.yaml"), "width: 1280\nheight: 720\n").unwrap();
+    /// std::fs::write(dir.join("g.yaml"), "graph: g\nnodes:\n  cam: { operator: x, rate_hz: 5, config_file: cam.yaml }\n").unwrap();
+    /// let g = load_file(&dir.join("g.yaml")).unwrap();
+    /// assert_eq!(g.spec.nodes["cam"].config, serde_json::json!({ "width": 1280, "height": 720 }));
+    /// let file = g.config_file("cam").unwrap();
+    /// assert_eq!(file.path, dir.join("cam.yaml"));
+    /// assert_eq!(file.position(&[dexflow_runtime::catalog::PathSegment::Key("height".into())]), (2, 9));
+    /// std::fs::remove_dir_all(&dir).unwrap();
+    /// ```
+    pub fn config_file(&self, node: &str) -> Option<&ConfigFile> {
+        self.config_files.get(node)
+    }
 }
 
 /// Reads and loads a graph file that must be free of errors: every error found is returned
@@ -142,36 +203,52 @@ pub fn load_file(path: &Path) -> Result<LoadedGraph, Vec<Diagnostic>> {
 pub fn load_file_partial(path: &Path) -> Result<LoadedGraph, Vec<Diagnostic>> {
     let at_start =
         |message: String, help: &str| vec![Diagnostic::new(path, (1, 1), message).with_help(help)];
-    let file = std::fs::File::open(path).map_err(|e| {
-        at_start(
+    let text = read_text(path).map_err(|e| match e {
+        ReadError::Open(e) => at_start(
             format!("cannot open the graph file: {e}"),
             "check the path and its permissions",
-        )
+        ),
+        ReadError::Read(e) => at_start(
+            format!("cannot read the graph file: {e}"),
+            "check the path and its permissions",
+        ),
+        ReadError::TooLarge => too_large(path),
+        ReadError::NotUtf8(at) => vec![
+            Diagnostic::new(path, at, "the graph file is not valid UTF-8 text")
+                .with_help("save the file as UTF-8"),
+        ],
     })?;
+    load_str_partial(path, &text)
+}
+
+/// Why a graph or config file could not be read as text.
+enum ReadError {
+    Open(std::io::Error),
+    Read(std::io::Error),
+    /// Larger than [`MAX_FILE_BYTES`].
+    TooLarge,
+    /// `(line, col)` of the first byte that is not UTF-8.
+    NotUtf8((usize, usize)),
+}
+
+/// Reads a file of at most [`MAX_FILE_BYTES`] of UTF-8 text.
+fn read_text(path: &Path) -> Result<String, ReadError> {
+    let file = std::fs::File::open(path).map_err(ReadError::Open)?;
     let mut bytes = Vec::new();
     file.take(MAX_FILE_BYTES as u64 + 1)
         .read_to_end(&mut bytes)
-        .map_err(|e| {
-            at_start(
-                format!("cannot read the graph file: {e}"),
-                "check the path and its permissions",
-            )
-        })?;
+        .map_err(ReadError::Read)?;
     if bytes.len() > MAX_FILE_BYTES {
-        return Err(too_large(path));
+        return Err(ReadError::TooLarge);
     }
-    let text = String::from_utf8(bytes).map_err(|e| {
+    String::from_utf8(bytes).map_err(|e| {
         let valid = &e.as_bytes()[..e.utf8_error().valid_up_to()];
         // The prefix is valid UTF-8 by construction.
         let prefix = std::str::from_utf8(valid).unwrap_or_default();
         let line = prefix.matches('\n').count() + 1;
         let col = prefix.rsplit('\n').next().unwrap_or("").chars().count() + 1;
-        vec![
-            Diagnostic::new(path, (line, col), "the graph file is not valid UTF-8 text")
-                .with_help("save the file as UTF-8"),
-        ]
-    })?;
-    load_str_partial(path, &text)
+        ReadError::NotUtf8((line, col))
+    })
 }
 
 fn complete(graph: LoadedGraph) -> Result<LoadedGraph, Vec<Diagnostic>> {
@@ -237,11 +314,13 @@ pub fn load_str_partial(file: &Path, text: &str) -> Result<LoadedGraph, Vec<Diag
         file,
         diags,
         unloaded: Unloaded::default(),
+        config_files: BTreeMap::new(),
     };
     let spec = loader.graph_fields(&doc);
     let Loader {
         mut diags,
         unloaded,
+        config_files,
         ..
     } = loader;
     sort_diagnostics(&mut diags);
@@ -252,6 +331,7 @@ pub fn load_str_partial(file: &Path, text: &str) -> Result<LoadedGraph, Vec<Diag
         index: doc,
         diagnostics: diags,
         unloaded,
+        config_files,
     })
 }
 
@@ -287,6 +367,8 @@ struct Loader<'f> {
     file: &'f Path,
     diags: Vec<Diagnostic>,
     unloaded: Unloaded,
+    /// The config files of the nodes that loaded, by node id.
+    config_files: BTreeMap<String, ConfigFile>,
 }
 
 fn key(k: &str) -> PathSegment {
@@ -425,6 +507,7 @@ impl Loader<'_> {
         };
         let before = self.diags.len();
         let fields = struct_fields::<NodeSpec>();
+        let mut config_file = None;
         for (i, e) in entries.iter().enumerate() {
             if !fields.contains(&e.key.as_str()) {
                 self.unknown_key(e, fields, "a node");
@@ -444,16 +527,139 @@ impl Loader<'_> {
                         pos: node.value.pos,
                         kind: Kind::Map(&entries[i..=i]),
                     };
-                    if self.field::<NodeSpec>(doc, one, &base).is_some() && k == "config" {
-                        self.non_finite(&e.value);
+                    let Some(one) = self.field::<NodeSpec>(doc, one, &base) else {
+                        continue;
+                    };
+                    match k {
+                        "config" => self.non_finite(&e.value),
+                        "config_file" => config_file = one.config_file,
+                        _ => {}
                     }
                 }
+            }
+        }
+        // The config file is read even when other fields failed, so that its own errors are
+        // reported in the same run.
+        let mut config = None;
+        if let Some(written) = &config_file {
+            if entries.iter().any(|e| e.key == "config") {
+                self.diags.push(
+                    Diagnostic::new(
+                        self.file,
+                        node.key_pos.pair(),
+                        format!("node `{}` has both `config` and `config_file`", node.key),
+                    )
+                    .with_help(
+                        "keep one: `config` holds the operator's configuration inline, \
+                         `config_file` names a YAML or JSON file that holds it",
+                    ),
+                );
+            } else {
+                config = self.config_file(doc, &node.key, written);
             }
         }
         if self.diags.len() > before {
             return None;
         }
-        self.field::<NodeSpec>(doc, De::node(&node.value), &base)
+        let mut spec = self.field::<NodeSpec>(doc, De::node(&node.value), &base)?;
+        if let Some((value, file)) = config {
+            spec.config = value;
+            self.config_files.insert(node.key.clone(), file);
+        }
+        Some(spec)
+    }
+
+    /// Reads and parses the `config_file:` of node `id` (as `written` in the graph file),
+    /// reporting what is wrong: in the graph file when the file cannot be read, in the config
+    /// file at its own line and column otherwise.
+    fn config_file(
+        &mut self,
+        doc: &Document,
+        id: &str,
+        written: &str,
+    ) -> Option<(serde_json::Value, ConfigFile)> {
+        let at = doc
+            .position(&[key("nodes"), key(id), key("config_file")])
+            .pair();
+        let dir = self.file.parent().unwrap_or(Path::new(""));
+        let relative_help = || {
+            let folder = if dir.as_os_str().is_empty() {
+                "the current directory".to_owned()
+            } else {
+                format!("`{}`", dir.display())
+            };
+            format!(
+                "`config_file` is a YAML or JSON file, relative to the graph file's folder ({folder})"
+            )
+        };
+        if written.is_empty() {
+            self.diags.push(
+                Diagnostic::new(
+                    self.file,
+                    at,
+                    format!("`config_file` of node `{id}` is empty"),
+                )
+                .with_help(relative_help()),
+            );
+            return None;
+        }
+        let path = dir.join(written);
+        let in_file = |at: (usize, usize), message: &str| {
+            Diagnostic::new(&path, at, format!("config file of node `{id}`: {message}"))
+        };
+        let text = match read_text(&path) {
+            Ok(text) => text,
+            Err(e) => {
+                let d = match e {
+                    ReadError::Open(e) | ReadError::Read(e) => Diagnostic::new(
+                        self.file,
+                        at,
+                        format!(
+                            "cannot read config file `{}` of node `{id}`: {e}",
+                            path.display()
+                        ),
+                    )
+                    .with_help(relative_help()),
+                    ReadError::TooLarge => in_file(
+                        (1, 1),
+                        &format!("the file is larger than {} MiB", MAX_FILE_BYTES >> 20),
+                    )
+                    .with_help("configs are small; move large data into files the operator reads"),
+                    ReadError::NotUtf8(at) => in_file(at, "the file is not valid UTF-8 text")
+                        .with_help("save the file as UTF-8"),
+                };
+                self.diags.push(d);
+                return None;
+            }
+        };
+        let parsed = yaml::parse_as(&text, FileKind::Config);
+        let mut problems = parsed.problems;
+        if let Some(d) = &parsed.document {
+            problems.extend(d.root().non_finite_floats());
+        }
+        let failed = !problems.is_empty();
+        for p in problems {
+            self.diags
+                .push(in_file(p.pos.pair(), &p.message).with_optional_help(p.help));
+        }
+        let index = parsed.document.filter(|_| !failed)?;
+        let config = match index.root().to_json() {
+            Ok(config) => config,
+            // Not reached: non-finite floats, the only failure, were reported above.
+            Err(p) => {
+                self.diags
+                    .push(in_file(p.pos.pair(), &p.message).with_optional_help(p.help));
+                return None;
+            }
+        };
+        let absolute = std::path::absolute(&path).unwrap_or_else(|_| path.clone());
+        let file = ConfigFile {
+            path,
+            absolute,
+            text,
+            index,
+        };
+        Some((config, file))
     }
 
     fn non_finite(&mut self, node: &Node) {

@@ -4,7 +4,8 @@
 //! loader keeps every node and top-level field that loads when others do not, and the checker
 //! runs on that partial graph, so one run reports every error of both, each as a [`Diagnostic`]
 //! with file, line and column, sorted by position. [`load_file`] / [`load_str`] accept only a
-//! graph free of loading errors.
+//! graph free of loading errors. A node's `config_file:` is read by the loader; its errors
+//! name the config file, line and column.
 pub mod check;
 pub mod diagnostic;
 pub mod load;
@@ -17,7 +18,8 @@ pub use check::{
 };
 pub use diagnostic::{Diagnostic, render_diagnostics};
 pub use load::{
-    LoadedGraph, MAX_FILE_BYTES, load_file, load_file_partial, load_str, load_str_partial,
+    ConfigFile, LoadedGraph, MAX_FILE_BYTES, load_file, load_file_partial, load_str,
+    load_str_partial,
 };
 pub use schema::{graph_schema, graph_schema_text, write_graph_schema};
 pub use spec::*;

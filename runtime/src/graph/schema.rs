@@ -1,5 +1,7 @@
 //! The JSON Schema of graph files, for editors: the schema of [`GraphFile`] plus, for every kind
 //! of the catalog, the schema of that kind's `config:` (`if operator == kind then config: ...`).
+//! A node's `config_file:` is a path: the file it names is checked by `dexflow check`, not by
+//! the schema; the schema only refuses a node with both `config` and `config_file`.
 //!
 //! The committed copy is `schemas/graph.schema.json`; a test of the crate that owns the real
 //! catalog regenerates it and fails when it drifts.
@@ -50,6 +52,13 @@ pub fn graph_schema(catalog: &dyn Catalog) -> Value {
             "description": "`node/output`: the producing node and its output."
         });
         defs.insert("InputSpec".to_owned(), json!({ "anyOf": [short, input] }));
+    }
+    // The loader refuses a node with both; schemars cannot say so from the struct.
+    if let Some(Value::Object(node)) = defs.get_mut("NodeSpec") {
+        node.insert(
+            "not".to_owned(),
+            json!({ "required": ["config", "config_file"] }),
+        );
     }
 
     let mut clauses = Vec::new();
@@ -214,9 +223,11 @@ mod tests {
             "rt",
             "restart",
             "config",
+            "config_file",
         ] {
             assert!(!node["properties"][field].is_null(), "{field}");
         }
+        assert_eq!(node["not"]["required"], json!(["config", "config_file"]));
         let clauses = node["allOf"].as_array().unwrap();
         assert_eq!(clauses.len(), 3);
         assert_eq!(

@@ -74,9 +74,15 @@ pub struct NodeSpec {
     /// Seconds the node may take to become ready before the launch fails.
     #[serde(default)]
     pub ready_timeout_s: Option<f64>,
-    /// The operator's own configuration, checked against its config type.
+    /// The operator's own configuration, checked against its config type. With `config_file`,
+    /// the loader fills it from that file.
     #[serde(default)]
     pub config: serde_json::Value,
+    /// The operator's configuration in a file of its own, YAML or JSON, relative to the graph
+    /// file's folder; instead of `config` (not both). The loader reads it into `config`, and
+    /// reports errors in it at the file's own line and column.
+    #[serde(default)]
+    pub config_file: Option<String>,
 }
 
 /// What a deadline miss does.

@@ -4,7 +4,11 @@
 //! (`null`/`~`, `true`/`false`, decimal, `0x` and `0o` integers, floats with `.inf`/`.nan`,
 //! anything else a string; quoted scalars are always strings). Aliases are expanded by copying
 //! the anchored value, with a cap on the expanded size. Duplicate keys, nesting deeper than
-//! [`MAX_DEPTH`], several documents and a top level that is not a map are reported.
+//! [`MAX_DEPTH`], several documents and (for a graph file) a top level that is not a map are
+//! reported.
+//!
+//! [`parse`] reads a graph file; [`parse_config`] reads a node's `config_file:`, whose top level
+//! may be any value (JSON text is YAML too, so JSON config files read the same way).
 //!
 //! ```
 //! use dexflow_runtime::catalog::PathSegment;
@@ -144,10 +148,29 @@ pub struct Duplicate {
     pub first: Pos,
 }
 
-/// A parsed document: a map at the top level.
+/// A parsed document: a map at the top level for a graph file, any value for a config file.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Document {
     root: Node,
+}
+
+/// What a parsed text is: it decides what the top level may be and how messages name the file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FileKind {
+    /// A graph file: the top level is a map with `graph:` and `nodes:`.
+    Graph,
+    /// A node's `config_file:`: any value; an empty file is `null` (as an absent `config:`).
+    Config,
+}
+
+impl FileKind {
+    /// `graph file` / `config file`.
+    pub fn noun(self) -> &'static str {
+        match self {
+            FileKind::Graph => "graph file",
+            FileKind::Config => "config file",
+        }
+    }
 }
 
 /// The result of [`parse`]: the document when the text could be read as one, and every problem
@@ -161,7 +184,7 @@ pub struct Parsed {
 }
 
 impl Document {
-    /// The top-level map.
+    /// The top-level value (always a map for a graph file).
     pub fn root(&self) -> &Node {
         &self.root
     }
@@ -387,9 +410,31 @@ fn is_core_float(s: &str) -> bool {
     i == b.len()
 }
 
-/// Parses YAML text into a [`Document`], collecting every problem it can.
+/// Parses a graph file's YAML text into a [`Document`], collecting every problem it can.
 pub fn parse(text: &str) -> Parsed {
+    parse_as(text, FileKind::Graph)
+}
+
+/// Parses a config file (YAML or JSON) into a [`Document`] whose root is the config value.
+///
+/// ```
+/// use dexflow_runtime::graph::yaml::{self, Pos};
+///
+/// let parsed = yaml::parse_config("{\n\t\"width\": 1280,\n\t\"modes\": [\"rgb\", \"depth\"]\n}\n");
+/// assert!(parsed.problems.is_empty(), "{:?}", parsed.problems);
+/// let doc = parsed.document.unwrap();
+/// assert_eq!(doc.root().to_json().unwrap()["modes"][1], "depth");
+/// assert_eq!(doc.position(&[dexflow_runtime::catalog::PathSegment::Key("width".into())]), Pos { line: 2, col: 11 });
+/// assert_eq!(yaml::parse_config("# nothing\n").document.unwrap().root().to_json().unwrap(), serde_json::Value::Null);
+/// ```
+pub fn parse_config(text: &str) -> Parsed {
+    parse_as(text, FileKind::Config)
+}
+
+/// Parses YAML text as a file of kind `kind`, collecting every problem it can.
+pub fn parse_as(text: &str, kind: FileKind) -> Parsed {
     let mut b = Builder {
+        kind,
         text,
         stack: Vec::new(),
         anchors: HashMap::new(),
@@ -404,7 +449,7 @@ pub fn parse(text: &str) -> Parsed {
         let (event, span) = match event {
             Ok(e) => e,
             Err(e) => {
-                let (message, help) = explain_scan_error(e.info());
+                let (message, help) = explain_scan_error(e.info(), kind);
                 b.fail(Pos::of(e.marker()), message, help);
                 break;
             }
@@ -418,7 +463,10 @@ pub fn parse(text: &str) -> Parsed {
                 if documents > 1 {
                     b.fail(
                         pos,
-                        "a graph file holds one YAML document, this is a second one".to_owned(),
+                        format!(
+                            "a {} holds one YAML document, this is a second one",
+                            kind.noun()
+                        ),
                         Some(
                             "remove the `---` line and what follows, or move it to its own file"
                                 .to_owned(),
@@ -441,20 +489,20 @@ pub fn parse(text: &str) -> Parsed {
     b.finish()
 }
 
-fn explain_scan_error(info: &str) -> (String, Option<String>) {
+fn explain_scan_error(info: &str, kind: FileKind) -> (String, Option<String>) {
     let help = if info.contains("tab") {
-        Some("indent with spaces: YAML does not allow tabs for indentation")
+        Some("indent with spaces: YAML does not allow tabs for indentation".to_owned())
     } else if info.contains("mapping values are not allowed") {
-        Some("check the indentation, or quote a value that contains `: `")
+        Some("check the indentation, or quote a value that contains `: `".to_owned())
     } else if info.contains("recursion limit") {
-        Some("flatten the structure: graph files need only a few levels")
+        Some(flatten_help(kind))
     } else if info.contains("unknown anchor") {
-        Some("define the anchor (`&name`) before using the alias (`*name`)")
+        Some("define the anchor (`&name`) before using the alias (`*name`)".to_owned())
     } else if info.contains("did not find expected")
         || info.contains("unclosed")
         || info.contains("end of stream")
     {
-        Some("check brackets, braces and quotes are closed")
+        Some("check brackets, braces and quotes are closed".to_owned())
     } else {
         None
     };
@@ -463,10 +511,18 @@ fn explain_scan_error(info: &str) -> (String, Option<String>) {
     } else {
         format!("invalid YAML: {info}")
     };
-    (message, help.map(str::to_owned))
+    (message, help)
+}
+
+fn flatten_help(kind: FileKind) -> String {
+    format!(
+        "flatten the structure: {}s need only a few levels",
+        kind.noun()
+    )
 }
 
 struct Builder<'t> {
+    kind: FileKind,
     text: &'t str,
     stack: Vec<Frame>,
     anchors: HashMap<usize, (Node, usize)>,
@@ -523,10 +579,10 @@ impl Builder<'_> {
                 format!(
                     "the document holds more than {MAX_VALUES} values (counting expanded aliases)"
                 ),
-                Some(
-                    "graph files are small: remove aliases that copy large values many times"
-                        .to_owned(),
-                ),
+                Some(format!(
+                    "{}s are small: remove aliases that copy large values many times",
+                    self.kind.noun()
+                )),
             );
             return false;
         }
@@ -570,7 +626,7 @@ impl Builder<'_> {
             self.problem(
                 pos,
                 format!("unsupported tag `{}`", tag_name(tag)),
-                Some(TAG_HELP.to_owned()),
+                Some(tag_help(self.kind)),
             );
             return untagged;
         }
@@ -593,7 +649,7 @@ impl Builder<'_> {
                 self.problem(
                     pos,
                     format!("unsupported tag `{}` on a scalar", tag_name(tag)),
-                    Some(TAG_HELP.to_owned()),
+                    Some(tag_help(self.kind)),
                 );
                 return untagged;
             }
@@ -641,7 +697,7 @@ impl Builder<'_> {
             self.fail(
                 pos,
                 format!("values are nested more than {MAX_DEPTH} levels deep"),
-                Some("flatten the structure: graph files need only a few levels".to_owned()),
+                Some(flatten_help(self.kind)),
             );
             return;
         }
@@ -651,7 +707,7 @@ impl Builder<'_> {
                 self.problem(
                     pos,
                     format!("unsupported tag `{}`", tag_name(tag)),
-                    Some(TAG_HELP.to_owned()),
+                    Some(tag_help(self.kind)),
                 );
             }
         }
@@ -792,6 +848,17 @@ impl Builder<'_> {
             };
         }
         let document = match self.root.take() {
+            // An empty config file is no config, as an absent `config:` is.
+            None if self.kind == FileKind::Config => Some(Document {
+                root: Node {
+                    pos: Pos { line: 1, col: 1 },
+                    value: Value::Scalar(Scalar {
+                        text: String::new(),
+                        resolved: Resolved::Null,
+                    }),
+                },
+            }),
+            Some(root) if self.kind == FileKind::Config => Some(Document { root }),
             None => {
                 self.problem(
                     Pos { line: 1, col: 1 },
@@ -831,8 +898,12 @@ impl Builder<'_> {
     }
 }
 
-const TAG_HELP: &str =
-    "graph files use untagged values (or `!!str`, `!!int`, `!!float`, `!!bool`, `!!null`)";
+fn tag_help(kind: FileKind) -> String {
+    format!(
+        "{}s use untagged values (or `!!str`, `!!int`, `!!float`, `!!bool`, `!!null`)",
+        kind.noun()
+    )
+}
 
 fn tag_name(tag: &Tag) -> String {
     if tag.is_yaml_core_schema() {
@@ -1015,6 +1086,44 @@ mod tests {
             "{:?}",
             p.problems
         );
+    }
+
+    #[test]
+    fn config_files_take_any_top_level_value_and_name_themselves() {
+        let list = parse_config("- 1\n- two\n");
+        assert!(list.problems.is_empty(), "{:?}", list.problems);
+        assert_eq!(
+            list.document.unwrap().root().to_json().unwrap(),
+            serde_json::json!([1, "two"])
+        );
+        // Compact JSON (no space after `:`) and tabs between tokens are JSON, and read as such.
+        let json = parse_config("{\"a\":{\"b\":[1,2.5,null,true]},\t\"c\":\"\\u00e9\\/\"}");
+        assert!(json.problems.is_empty(), "{:?}", json.problems);
+        assert_eq!(
+            json.document.unwrap().root().to_json().unwrap(),
+            serde_json::json!({"a": {"b": [1, 2.5, null, true]}, "c": "é/"})
+        );
+        assert_eq!(
+            parse_config("").document.unwrap().root().to_json().unwrap(),
+            serde_json::Value::Null
+        );
+        // Messages name a config file as such; a graph file still wants a map.
+        let two = parse_config("a: 1\n---\nb: 2\n");
+        assert_eq!(
+            two.problems[0].message,
+            "a config file holds one YAML document, this is a second one"
+        );
+        let tagged = parse_config("a: !x 1\n");
+        assert!(
+            tagged.problems[0]
+                .help
+                .as_deref()
+                .unwrap()
+                .starts_with("config files use untagged values"),
+            "{:?}",
+            tagged.problems
+        );
+        assert!(parse("- 1\n").problems[0].message.contains("must be a map"));
     }
 
     #[test]

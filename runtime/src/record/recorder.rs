@@ -7,16 +7,23 @@
 //! `lost`), and a full queue drops the sample (counted as `queue_full`). The counts go into a
 //! status channel every second (`/<graph>/_recorder/status`, JSON), into every file's
 //! `dexflow.drops` metadata when it is closed, and onto stderr on exit.
+//!
+//! The recorder also subscribes to the graph's events (`dexflow/<graph>/_events`, see
+//! [`crate::events`]) and writes each one, as JSON, to the channel `/<graph>/_events` of the file
+//! being written, at the event's own time. Events bypass the byte budget (they are tiny and
+//! rare: a recording must show every change of its graph); every file counts its events per
+//! kind in its `dexflow.events` metadata.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
 use std::time::{Duration, Instant};
 
+use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use mcap::records::{MessageHeader, Metadata};
 use serde::{Deserialize, Serialize};
@@ -25,6 +32,7 @@ use super::codec::{self, Encoded, Kind, Role, Sample};
 use super::shm;
 use super::spec::{CompressionSpec, RecordSpec};
 use crate::clock::now_ns;
+use crate::events::{self, GraphEvent};
 use crate::launch::NodeLaunch;
 use crate::node_main::{STOP, iceoryx_config, install_stop_handlers, quiet_iceoryx};
 use crate::port::InputPort;
@@ -69,14 +77,48 @@ impl StreamCounts {
 enum Item {
     Sample(usize, Sample, usize),
     Status,
+    /// A graph event, to be written whatever the queue holds.
+    Event(GraphEvent),
+    /// A sample of the events service that was not a graph event (counted, not written).
+    MalformedEvent,
 }
+
+/// Graph events by kind, and samples of the events service that were not graph events.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+struct EventTally {
+    by_kind: BTreeMap<String, u64>,
+    malformed: u64,
+}
+
+impl EventTally {
+    fn total(&self) -> u64 {
+        self.by_kind.values().sum()
+    }
+
+    /// The `dexflow.events` metadata record: the count of every kind seen, `total` and
+    /// `malformed`.
+    fn metadata(&self) -> BTreeMap<String, String> {
+        let mut m: BTreeMap<String, String> = self
+            .by_kind
+            .iter()
+            .map(|(k, n)| (k.clone(), n.to_string()))
+            .collect();
+        m.insert("total".to_owned(), self.total().to_string());
+        m.insert("malformed".to_owned(), self.malformed.to_string());
+        m
+    }
+}
+
+/// Malformed samples of the events service reported on stderr one by one; later ones are only
+/// counted (`malformed` in `dexflow.events`).
+const MALFORMED_EVENTS_REPORTED: u64 = 10;
 
 /// Receives until a stop signal, writes, and reports. Returns the exit code.
 pub fn run(launch: NodeLaunch) -> i32 {
     install_stop_handlers();
     quiet_iceoryx();
-    match record(launch) {
-        Ok(()) => 0,
+    match record(launch, &iceoryx_config(), &STOP) {
+        Ok(_) => 0,
         Err(e) => {
             eprintln!("error: {e}");
             1
@@ -92,7 +134,77 @@ struct Stream {
     last_seq: Option<u64>,
 }
 
-fn record(launch: NodeLaunch) -> Result<(), String> {
+/// Moves every sample waiting on the events `subscriber` into the writer's queue; returns
+/// whether there was any.
+///
+/// Events skip the byte budget and wait for room in the queue rather than being dropped: they
+/// are tiny and rare, and a recording must show every change of its graph.
+fn receive_events(
+    subscriber: &Subscriber<ipc::Service, [u8], ()>,
+    service: &str,
+    tx: &SyncSender<Item>,
+    tally: &mut EventTally,
+) -> bool {
+    let mut any = false;
+    while let Ok(Some(sample)) = subscriber.receive() {
+        any = true;
+        let bytes = sample.payload();
+        let item = match serde_json::from_slice::<GraphEvent>(bytes) {
+            Ok(event) => {
+                *tally.by_kind.entry(event.kind.clone()).or_default() += 1;
+                Item::Event(event)
+            }
+            Err(e) => {
+                tally.malformed += 1;
+                if tally.malformed <= MALFORMED_EVENTS_REPORTED {
+                    eprintln!(
+                        "recorder: a sample of {} bytes on `{service}` is not a graph event \
+                         (JSON with kind, node, at_ns, detail): {e}; skipped",
+                        bytes.len()
+                    );
+                }
+                if tally.malformed == MALFORMED_EVENTS_REPORTED {
+                    eprintln!(
+                        "recorder: further malformed samples on `{service}` are only counted \
+                         (`malformed` in each file's `dexflow.events`)"
+                    );
+                }
+                Item::MalformedEvent
+            }
+        };
+        drop(sample);
+        // Fails only when the writer has stopped, and `record` reports why it did.
+        let _ = tx.send(item);
+    }
+    any
+}
+
+/// The recorder node: subscribes to the launch's streams and to the graph's events in the
+/// iceoryx2 domain of `iceoryx`, records until `stop` is set, and returns the files written
+/// (several when the recording is split). [`run`] calls it with the run's domain and [`STOP`].
+///
+/// ```no_run
+/// # use std::sync::atomic::AtomicBool;
+/// # use dexflow_runtime::launch::NodeLaunch;
+/// # use dexflow_runtime::record::recorder::{self, RecorderConfig};
+/// # fn example(config: RecorderConfig) -> Result<(), String> {
+/// let launch = NodeLaunch {
+///     operator: recorder::RECORDER_KIND.to_owned(),
+///     config: serde_json::to_value(config).unwrap(),
+///     ..NodeLaunch::new("demo", recorder::RECORDER_NODE)
+/// };
+/// let stop = AtomicBool::new(false);
+/// // Another thread sets `stop`; the recorder then writes what it received and closes its files.
+/// let files = recorder::record(launch, iceoryx2::config::Config::global_config(), &stop)?;
+/// # let _ = files;
+/// # Ok(())
+/// # }
+/// ```
+pub fn record(
+    launch: NodeLaunch,
+    iceoryx: &iceoryx2::config::Config,
+    stop: &AtomicBool,
+) -> Result<Vec<PathBuf>, String> {
     let config: RecorderConfig = serde_json::from_value(launch.config.clone())
         .map_err(|e| format!("recorder config: {e}"))?;
     let graph = launch.graph.clone();
@@ -107,9 +219,8 @@ fn record(launch: NodeLaunch) -> Result<(), String> {
             );
         }
     }
-    let iox = iceoryx_config();
     let node = NodeBuilder::new()
-        .config(&iox)
+        .config(iceoryx)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
         .map_err(|e| format!("iceoryx2 node: {e:?}"))?;
@@ -138,6 +249,12 @@ fn record(launch: NodeLaunch) -> Result<(), String> {
         .publisher_builder()
         .create()
         .map_err(|e| format!("statistics publisher: {e:?}"))?;
+    let events_service = events::events_service(&graph);
+    let events_subscriber = events::open_events_service(&node, &graph)?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| format!("subscriber of `{events_service}`: {e:?}"))?;
+    let mut event_tally = EventTally::default();
 
     let counts = Arc::new(std::sync::Mutex::new(vec![
         StreamCounts::default();
@@ -235,8 +352,10 @@ fn record(launch: NodeLaunch) -> Result<(), String> {
         }
     };
     use dexflow_schemas::FrameName;
-    while !STOP.load(Ordering::SeqCst) {
-        let any = receive(&mut streams, &tx, &mut received);
+    while !stop.load(Ordering::SeqCst) {
+        let samples = receive(&mut streams, &tx, &mut received);
+        let events = receive_events(&events_subscriber, &events_service, &tx, &mut event_tally);
+        let any = samples || events;
         if last_report.elapsed() >= Duration::from_secs(1) {
             publish_stats(received, &streams, node_state::RUNNING);
             let _ = tx.try_send(Item::Status);
@@ -248,6 +367,7 @@ fn record(launch: NodeLaunch) -> Result<(), String> {
     }
     // What arrived before the stop is still recorded.
     receive(&mut streams, &tx, &mut received);
+    receive_events(&events_subscriber, &events_service, &tx, &mut event_tally);
     drop(tx);
     let result = writer
         .join()
@@ -279,7 +399,29 @@ fn record(launch: NodeLaunch) -> Result<(), String> {
     if dropped == 0 {
         eprintln!("recorder: no sample was dropped");
     }
-    Ok(())
+    if event_tally.total() > 0 || event_tally.malformed > 0 {
+        let kinds: Vec<String> = event_tally
+            .by_kind
+            .iter()
+            .map(|(k, n)| format!("{n} {k}"))
+            .collect();
+        let malformed = match event_tally.malformed {
+            0 => String::new(),
+            n => format!(
+                "; {n} samples on `{events_service}` were not graph events and were skipped"
+            ),
+        };
+        eprintln!(
+            "recorder: {} graph events written{}{malformed}",
+            event_tally.total(),
+            if kinds.is_empty() {
+                String::new()
+            } else {
+                format!(" ({})", kinds.join(", "))
+            },
+        );
+    }
+    Ok(files)
 }
 
 /// The path of file `index` of a recording (`index` only matters when splitting).
@@ -360,6 +502,9 @@ struct OpenFile {
     path: PathBuf,
     channels: HashMap<(usize, Role), u16>,
     status_channel: u16,
+    events_channel: u16,
+    /// Graph events written to this file (and malformed ones skipped while it was open).
+    events: EventTally,
     first_log: Option<u64>,
     /// Counts at the moment the file was opened (its drops are the difference).
     counts_at_open: Vec<StreamCounts>,
@@ -504,6 +649,24 @@ impl Recording<'_> {
                 &BTreeMap::new(),
             )
             .map_err(|e| mcap_err(&path, e))?;
+        // Every file, also each part of a split recording, declares the events channel before
+        // its first message, as it does every stream's.
+        let events_schema = writer
+            .add_schema(
+                events::EVENT_SCHEMA_NAME,
+                "jsonschema",
+                events::EVENT_JSON_SCHEMA.as_bytes(),
+            )
+            .map_err(|e| mcap_err(&path, e))?;
+        let mut m = BTreeMap::new();
+        m.insert("dexflow.role".to_owned(), "event".to_owned());
+        m.insert(
+            "dexflow.service".to_owned(),
+            events::events_service(self.graph),
+        );
+        let events_channel = writer
+            .add_channel(events_schema, &events::events_topic(self.graph), "json", &m)
+            .map_err(|e| mcap_err(&path, e))?;
         self.files.push(path.clone());
         Ok(OpenFile {
             writer,
@@ -511,6 +674,8 @@ impl Recording<'_> {
             path,
             channels,
             status_channel,
+            events_channel,
+            events: EventTally::default(),
             first_log: None,
             counts_at_open: counts.to_vec(),
         })
@@ -581,6 +746,11 @@ impl Recording<'_> {
         w.write_metadata(&Metadata {
             name: "dexflow.counts".into(),
             metadata: detail,
+        })
+        .map_err(|e| mcap_err(&path, e))?;
+        w.write_metadata(&Metadata {
+            name: "dexflow.events".into(),
+            metadata: f.events.metadata(),
         })
         .map_err(|e| mcap_err(&path, e))?;
         if !self.calibration.is_empty() {
@@ -670,6 +840,7 @@ fn write_loop(
     let split = config.spec.split.clone().unwrap_or_default();
     let max_bytes = split.max_mb.map(|mb| (mb * 1e6) as u64);
     let max_ns = split.max_s.map(|s| (s * 1e9) as u64);
+    let mut event_sequence = 0u32;
     loop {
         let item = match rx.recv_timeout(flush_every) {
             Ok(item) => Some(item),
@@ -739,6 +910,30 @@ fn write_loop(
                     )
                     .map_err(|err| mcap_err(&file.path, err))?;
             }
+            Some(Item::Event(event)) => {
+                let data = serde_json::to_vec(&event).map_err(|e| {
+                    format!(
+                        "graph event `{}` of node `{}`: cannot write it as JSON: {e}",
+                        event.kind, event.node
+                    )
+                })?;
+                // The event's own time (CLOCK_MONOTONIC, like every capture stamp), not the
+                // time it reached the recorder.
+                file.writer
+                    .write_to_known_channel(
+                        &MessageHeader {
+                            channel_id: file.events_channel,
+                            sequence: event_sequence,
+                            log_time: event.at_ns,
+                            publish_time: event.at_ns,
+                        },
+                        &data,
+                    )
+                    .map_err(|err| mcap_err(&file.path, err))?;
+                event_sequence = event_sequence.wrapping_add(1);
+                *file.events.by_kind.entry(event.kind).or_default() += 1;
+            }
+            Some(Item::MalformedEvent) => file.events.malformed += 1,
             None => {}
         }
         if last_flush.elapsed() >= flush_every {

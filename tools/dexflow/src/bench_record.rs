@@ -78,6 +78,7 @@ fn run_graph(o: &Options, g: &CheckedGraph, record: bool) -> Result<RunResult> {
         verbose: false,
         exclude: Default::default(),
         bench: false,
+        watch: false,
     };
     let name = g.spec.graph.clone();
     let g2 = g.clone();

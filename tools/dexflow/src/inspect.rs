@@ -14,7 +14,7 @@ use iceoryx2::prelude::*;
 
 const TIMEOUT: Duration = Duration::from_secs(2);
 
-fn one_graph(graph: Option<&str>) -> Result<String> {
+pub fn one_graph(graph: Option<&str>) -> Result<String> {
     if let Some(g) = graph {
         return Ok(g.to_owned());
     }
@@ -235,7 +235,13 @@ pub fn topics(graph: Option<&str>) -> Result<std::process::ExitCode> {
                 Some(g) => name.starts_with(&format!("dexflow/{g}/")),
                 None => name.starts_with("dexflow/"),
             };
-            if keep && !name.contains("/_stats/") {
+            // Statistics, histograms, graph events and hot-swap channels are the runtime's own
+            // services, not streams.
+            let own = ["/_stats/", "/_hist/", "/_swap/"]
+                .iter()
+                .any(|p| name.contains(p))
+                || name.ends_with("/_events");
+            if keep && !own {
                 rows.push(name);
             }
         }

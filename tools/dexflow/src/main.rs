@@ -4,8 +4,10 @@ mod bench_graph;
 mod bench_ik;
 mod bench_policy;
 mod bench_record;
+mod bench_swap;
 mod inspect;
 mod mcap_tools;
+mod swap_cmd;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -55,6 +57,38 @@ enum Cmd {
         /// Do not record, even if the graph has a `record:` section.
         #[arg(long, conflicts_with = "record")]
         no_record: bool,
+        /// Hot-swap a node when its executable (`exe:` nodes) or its `config_file:` changes on
+        /// disk, with the checks of `dexflow swap`.
+        #[arg(long)]
+        watch: bool,
+    },
+    /// Hot-swap a node of a running graph: the replacement starts in standby, its ports and
+    /// types are checked against the running node's, the state is moved across, and it takes
+    /// over at a tick boundary. Anything wrong before the takeover leaves the old node running.
+    Swap {
+        /// The node to swap.
+        node: String,
+        /// Graph name (default: the only running graph).
+        #[arg(long)]
+        graph: Option<String>,
+        /// The replacement operator executable.
+        #[arg(long, conflicts_with = "operator")]
+        exe: Option<PathBuf>,
+        /// The replacement built-in operator kind (default: the running node's).
+        #[arg(long)]
+        operator: Option<String>,
+        /// The replacement's config, YAML or JSON (default: the running node's). Relative paths
+        /// in it resolve against the directory `dexflow run` was started in.
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+        /// Start the replacement without the running node's state (needed when its
+        /// STATE_VERSION differs).
+        #[arg(long)]
+        cold: bool,
+        /// How long the replacement may take to become ready (default: the node's
+        /// `ready_timeout_s`).
+        #[arg(long, value_parser = parse_duration)]
+        deadline: Option<Duration>,
     },
     /// Play a recording into a graph in place of its source nodes.
     Replay {
@@ -99,7 +133,14 @@ enum Cmd {
     },
     /// Run one node (started by `dexflow run`; reads DEXFLOW_NODE_LAUNCH).
     #[command(hide = true)]
-    Node,
+    Node {
+        /// Describe this built-in operator kind (config JSON on stdin) instead of running.
+        #[arg(long)]
+        kind: Option<String>,
+        /// With `--kind`: print the description.
+        #[arg(long = "dexflow-describe")]
+        describe: bool,
+    },
     /// List the nodes of running graphs: pid, state, restarts.
     Ps {
         /// Graph name (default: every running graph).
@@ -277,6 +318,42 @@ enum BenchCmd {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// Hot swap under load: runs a graph (without recording), swaps one node again and again,
+    /// and reports each swap's phases, the time to the new process's first sample, the largest
+    /// gap in the node's outputs and downstream (against as long a window without a swap, in the
+    /// same run), lost or repeated sequence numbers, and failed swaps.
+    Swap {
+        /// The graph.
+        graph: PathBuf,
+        /// The node to swap.
+        #[arg(long)]
+        node: String,
+        /// Number of swaps.
+        #[arg(long, default_value_t = 10)]
+        swaps: usize,
+        /// The least time from one swap's request to the next (a swap also waits until the
+        /// window before it, as long as the previous swap's window, holds no swap).
+        #[arg(long, value_parser = parse_duration, default_value = "1s")]
+        every: Duration,
+        /// Replacement configs, YAML or JSON, used in turn (default: the running node's).
+        #[arg(long = "config", value_name = "FILE")]
+        configs: Vec<PathBuf>,
+        /// The replacement built-in operator kind (default: the running node's).
+        #[arg(long, conflicts_with = "exe")]
+        operator: Option<String>,
+        /// The replacement operator executable.
+        #[arg(long)]
+        exe: Option<PathBuf>,
+        /// Start the replacements without the running node's state.
+        #[arg(long)]
+        cold: bool,
+        /// Time between the graph running and the first swap.
+        #[arg(long, value_parser = parse_duration, default_value = "2s")]
+        warmup: Duration,
+        /// Also write the figures as JSON (`dexflow.bench.swap.v1`) here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
 }
 
 #[derive(Subcommand)]
@@ -374,6 +451,7 @@ fn replay(
         verbose: true,
         exclude: replaced.clone(),
         bench: false,
+        watch: false,
     };
     let graph_name = g.spec.graph.clone();
     let expected = g.nodes.len() - replaced.len() + usize::from(g.spec.record.is_some());
@@ -550,6 +628,7 @@ fn main() -> ExitCode {
             | Cmd::Topics { .. }
             | Cmd::Echo { .. }
             | Cmd::Hz { .. }
+            | Cmd::Swap { .. }
     );
     let result = run(cli);
     // Inspection commands open an iceoryx2 node of their own; like the supervisor, leave the
@@ -596,6 +675,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             summary,
             record,
             no_record,
+            watch,
         } => {
             let Ok(mut g) = load_checked(&file) else {
                 bail!("`{}` has errors; nothing was started", file.display());
@@ -608,6 +688,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 verbose: true,
                 exclude: Default::default(),
                 bench: false,
+                watch,
             };
             let s = dexflow_runtime::supervisor::run(&g, &opts)?;
             if summary {
@@ -709,6 +790,40 @@ fn run(cli: Cli) -> Result<ExitCode> {
             })?;
             Ok(ExitCode::SUCCESS)
         }
+        Cmd::Bench {
+            what:
+                Some(BenchCmd::Swap {
+                    graph,
+                    node,
+                    swaps,
+                    every,
+                    configs,
+                    operator,
+                    exe,
+                    cold,
+                    warmup,
+                    json,
+                }),
+            ..
+        } => {
+            let Ok(g) = load_checked(&graph) else {
+                bail!("`{}` has errors; nothing was started", graph.display());
+            };
+            bench_swap::run(bench_swap::Options {
+                graph: g,
+                graph_file: graph,
+                node,
+                swaps,
+                every,
+                configs,
+                operator,
+                exe,
+                cold,
+                warmup,
+                json,
+                node_exe: std::env::current_exe().context("cannot find the dexflow executable")?,
+            })
+        }
         Cmd::Mcap { what } => {
             let mut out = std::io::stdout().lock();
             match what {
@@ -719,7 +834,28 @@ fn run(cli: Cli) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Node => {
+        Cmd::Swap {
+            node,
+            graph,
+            exe,
+            operator,
+            config,
+            cold,
+            deadline,
+        } => swap_cmd::run(swap_cmd::Options {
+            node,
+            graph,
+            exe,
+            operator,
+            config,
+            cold,
+            deadline,
+        }),
+        Cmd::Node {
+            kind: Some(kind),
+            describe: true,
+        } => Ok(ExitCode::from(describe_builtin(&kind))),
+        Cmd::Node { .. } => {
             let text = std::env::var(dexflow_runtime::launch::LAUNCH_ENV).context(
                 "`dexflow node` is started by `dexflow run`, which sets DEXFLOW_NODE_LAUNCH",
             )?;
@@ -782,4 +918,26 @@ fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
     }
+}
+
+/// `dexflow node --kind KIND --dexflow-describe`: describes a built-in operator for a hot swap
+/// (config JSON on stdin), as an operator executable answers the checker.
+fn describe_builtin(kind: &str) -> u8 {
+    let config = match dexflow_runtime::node_main::describe_config_from_stdin() {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("{e}");
+            return 2;
+        }
+    };
+    let answer = match dexflow_runtime::catalog::Catalog::describe(&Builtins, kind, &config) {
+        Some(Ok(d)) => dexflow_runtime::catalog::DescribeAnswer::Ok(d),
+        Some(Err(e)) => dexflow_runtime::catalog::DescribeAnswer::ConfigError(e),
+        None => {
+            eprintln!("unknown operator kind `{kind}`");
+            return 2;
+        }
+    };
+    println!("{}", serde_json::to_string(&answer).unwrap_or_default());
+    0
 }

@@ -24,13 +24,19 @@ const RECORD_PREFIX: u64 = 9;
 const DROPS_METADATA: &str = "dexflow.drops";
 /// Metadata record of a split recording: `index`, `previous`, `next`.
 const SPLIT_METADATA: &str = "dexflow.split";
+/// Metadata record the recorder writes when it finishes: graph events per kind, `total`,
+/// `malformed`.
+const EVENTS_METADATA: &str = "dexflow.events";
+/// Topic suffix of the recorder's graph-event channel (JSON, `/<graph>/_events`).
+const EVENTS_TOPIC_SUFFIX: &str = "/_events";
 
 // ------------------------------------------------------------------------------------------------
 // info
 
 /// Prints a human-readable summary of the MCAP file at `path` to `out`: size, time range,
 /// compression, chunk and message counts, one row per channel (topic, schema, encoding, message
-/// count, rate, the recorder's drop count), the attachments and the metadata records.
+/// count, rate, the recorder's drop count), the number of graph events (the recorder's
+/// `/<graph>/_events` channel, by kind), the attachments and the metadata records.
 ///
 /// A complete file is described from its summary section and indexes without decompressing any
 /// chunk. A file without a summary (for example a recorder killed by SIGKILL) is scanned from the
@@ -694,6 +700,7 @@ fn print_info(info: &FileInfo, out: &mut impl Write) -> std::io::Result<()> {
             "drops:        unknown: no `{DROPS_METADATA}` record, so the recorder did not finish this file"
         )?,
     }
+    print_events(info, out)?;
     writeln!(out)?;
 
     let mut rows = vec![[
@@ -774,6 +781,42 @@ fn print_info(info: &FileInfo, out: &mut impl Write) -> std::io::Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// The `events:` line: messages on the graph-event channels, by kind from `dexflow.events` when
+/// the recorder finished the file. Files without an events channel (older recordings, other
+/// writers) get no line.
+fn print_events(info: &FileInfo, out: &mut impl Write) -> std::io::Result<()> {
+    let channels: Vec<&ChannelRow> = info
+        .channels
+        .iter()
+        .filter(|c| c.topic.ends_with(EVENTS_TOPIC_SUFFIX))
+        .collect();
+    if channels.is_empty() {
+        return Ok(());
+    }
+    let count: u64 = channels.iter().map(|c| c.span.count).sum();
+    let mut line = format!("events:       {count} graph event{}", plural(count));
+    if let Some(m) = info
+        .metadata
+        .iter()
+        .rev()
+        .find(|m| m.name == EVENTS_METADATA)
+    {
+        let kinds: Vec<String> = m
+            .metadata
+            .iter()
+            .filter(|(k, _)| k.as_str() != "total" && k.as_str() != "malformed")
+            .map(|(k, n)| format!("{n} {k}"))
+            .collect();
+        if !kinds.is_empty() {
+            line += &format!(" ({})", kinds.join(", "));
+        }
+        if let Some(bad) = m.metadata.get("malformed").filter(|n| n.as_str() != "0") {
+            line += &format!("; {bad} malformed, not recorded");
+        }
+    }
+    writeln!(out, "{line}")
 }
 
 /// Prints `rows` (the first is the header) in aligned columns, two spaces apart.

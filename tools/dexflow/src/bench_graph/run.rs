@@ -631,6 +631,7 @@ pub fn run(mut o: Options) -> Result<Report> {
         verbose: false,
         exclude: Default::default(),
         bench: true,
+        watch: false,
     };
     let (g2, opts2) = (g.clone(), run_opts);
     let supervisor = std::thread::spawn(move || supervisor::run(&g2, &opts2));
