@@ -265,17 +265,26 @@ fn the_retargeting_is_swapped_to_a_new_config_during_capture() {
             "{s}: no seq lost or repeated"
         );
     }
-    // One IK answer per 20 Hz glove sample, across the swap: none lost, none twice.
+    // One IK answer per 20 Hz glove sample, across the swap: none lost, none twice. A command's
+    // stamp is the newest of its inputs (the glove sample, or the wrist on the 20 Hz grid), so
+    // it lies in [its glove sample's stamp, the next grid time). A lost answer would put the
+    // next glove sample's stamp (50 ms later) under it; a repeated one, the previous one's.
     let caps =
         |s: &str| -> Vec<u64> { r.samples[s].iter().map(|x| x.header().capture_ns).collect() };
     let hands = caps("down/right_hand");
     let answers = caps("retarget/command");
-    assert_eq!(
-        answers[..],
-        hands[..answers.len()],
-        "retarget/command follows down/right_hand"
+    assert!(
+        answers.len() <= hands.len() && hands.len() - answers.len() <= 2,
+        "{} answers to {} glove samples",
+        answers.len(),
+        hands.len()
     );
-    assert!(hands.len() - answers.len() <= 2);
+    for (i, (a, h)) in answers.iter().zip(&hands).enumerate() {
+        assert!(
+            *a >= *h && *a < *h + 50_000_000,
+            "retarget/command {i} (stamp {a}) does not answer down/right_hand {i} (stamp {h})"
+        );
+    }
     let committed: Vec<&serde_json::Value> = r
         .events
         .iter()
