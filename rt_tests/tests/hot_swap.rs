@@ -101,6 +101,36 @@ fn events_of<'a>(r: &'a Recording, kind: &str) -> Vec<&'a serde_json::Value> {
     r.events.iter().filter(|e| e["kind"] == kind).collect()
 }
 
+/// Stops the graph and reads its recording: the run ended cleanly, the recorder dropped
+/// nothing, and the file reads to its end. Returns the recording and the run's output.
+fn stop_and_read(run: Running, file: &Path) -> (Recording, String) {
+    let out = run.interrupt(LONG);
+    let log = text(&out);
+    assert!(out.status.success(), "{log}");
+    assert!(log.contains("recorder: no sample was dropped"), "{log}");
+    let r = read_recording(file);
+    assert_eq!(r.error, None);
+    (r, log)
+}
+
+/// The relay forwarded each source sample exactly once, in order (the last ones may still
+/// have been on their way at the stop).
+fn assert_relayed_one_for_one(r: &Recording) {
+    let (src, rel) = (captures(r, "source/pose"), captures(r, "relay/pose"));
+    assert_eq!(
+        rel[..],
+        src[..rel.len()],
+        "relay/pose carries the source's samples one for one"
+    );
+    assert!(src.len() - rel.len() <= 3);
+}
+
+/// Nothing of the test's iceoryx2 domain is left, and its files go.
+fn assert_clean(p: &str, dir: &Path) {
+    assert_eq!(leftovers(p), Vec::<String>::new());
+    let _ = std::fs::remove_dir_all(dir);
+}
+
 #[test]
 fn swapped_nodes_continue_with_no_lost_or_duplicated_sample_and_no_missing_tick() {
     let _guard = serial();
@@ -138,13 +168,7 @@ fn swapped_nodes_continue_with_no_lost_or_duplicated_sample_and_no_missing_tick(
     }
     // The graph runs on after the last swap.
     std::thread::sleep(Duration::from_millis(500));
-    let out = run.interrupt(LONG);
-    assert!(out.status.success(), "{}", text(&out));
-    let log = text(&out);
-    assert!(log.contains("recorder: no sample was dropped"), "{log}");
-
-    let r = read_recording(&file);
-    assert_eq!(r.error, None);
+    let (r, _) = stop_and_read(run, &file);
     let source = seqs(&r, "source/pose");
     let relay = seqs(&r, "relay/pose");
     assert_contiguous("source/pose", &source);
@@ -173,15 +197,7 @@ fn swapped_nodes_continue_with_no_lost_or_duplicated_sample_and_no_missing_tick(
         checked += 1;
     }
     assert_eq!(checked, 3);
-    // The relay forwarded each source sample exactly once, in order (the last ones may still
-    // have been on their way at the stop).
-    let relay_caps = captures(&r, "relay/pose");
-    assert_eq!(
-        relay_caps[..],
-        src_caps[..relay_caps.len()],
-        "relay/pose carries the source's samples one for one"
-    );
-    assert!(src_caps.len() - relay_caps.len() <= 3);
+    assert_relayed_one_for_one(&r);
     // The swaps are in the recording, with the pids ps showed.
     assert_eq!(committed.len(), 6, "{:#?}", r.events);
     for (e, (node, before, after)) in committed.iter().zip(&pids) {
@@ -189,8 +205,7 @@ fn swapped_nodes_continue_with_no_lost_or_duplicated_sample_and_no_missing_tick(
         assert_eq!(e["detail"]["old_pid"], *before);
         assert_eq!(e["detail"]["new_pid"], *after);
     }
-    assert_eq!(leftovers(&p), Vec::<String>::new());
-    let _ = std::fs::remove_dir_all(&dir);
+    assert_clean(&p, &dir);
 }
 
 #[test]
@@ -265,16 +280,13 @@ fn a_mismatched_replacement_is_refused_naming_both_sides_and_the_old_node_keeps_
         "the old relay runs on"
     );
     std::thread::sleep(Duration::from_millis(300));
-    let out = run.interrupt(LONG);
-    assert!(out.status.success(), "{}", text(&out));
-    let r = read_recording(&file);
+    let (r, _) = stop_and_read(run, &file);
     assert_contiguous("source/pose", &seqs(&r, "source/pose"));
     assert_contiguous("relay/pose", &seqs(&r, "relay/pose"));
     assert!(events_of(&r, "swap_committed").is_empty());
     // Every refusal the supervisor saw is an event (the broken YAML never reached it).
     assert_eq!(events_of(&r, "swap_refused").len(), 4, "{:#?}", r.events);
-    assert_eq!(leftovers(&p), Vec::<String>::new());
-    let _ = std::fs::remove_dir_all(&dir);
+    assert_clean(&p, &dir);
 }
 
 #[test]
@@ -322,9 +334,7 @@ fn a_state_version_change_is_refused_unless_cold() {
     let out = swap(&p, "swap-ver", &["relay"]);
     assert!(out.status.success(), "{}", text(&out));
     std::thread::sleep(Duration::from_millis(300));
-    let out = run.interrupt(LONG);
-    assert!(out.status.success(), "{}", text(&out));
-    let r = read_recording(&file);
+    let (r, _) = stop_and_read(run, &file);
     assert_contiguous("relay/pose", &seqs(&r, "relay/pose"));
     let committed = events_of(&r, "swap_committed");
     assert_eq!(committed.len(), 3, "{:#?}", r.events);
@@ -335,8 +345,7 @@ fn a_state_version_change_is_refused_unless_cold() {
     );
     assert_eq!(committed[2]["detail"]["cold"], false);
     assert_eq!(events_of(&r, "swap_refused").len(), 1);
-    assert_eq!(leftovers(&p), Vec::<String>::new());
-    let _ = std::fs::remove_dir_all(&dir);
+    assert_clean(&p, &dir);
 }
 
 #[test]
@@ -397,20 +406,15 @@ fn a_replacement_that_fails_or_is_late_is_rolled_back_and_the_old_node_never_sto
         (node_records(&p) == 5).then_some(())
     });
     std::thread::sleep(Duration::from_millis(300));
-    let out = run.interrupt(LONG);
-    assert!(out.status.success(), "{}", text(&out));
-    let r = read_recording(&file);
+    let (r, _) = stop_and_read(run, &file);
     assert_contiguous("source/pose", &seqs(&r, "source/pose"));
     assert_contiguous("relay/pose", &seqs(&r, "relay/pose"));
-    // The relay never stopped: it forwarded every source sample (bar the last few at the stop).
-    let (src, rel) = (captures(&r, "source/pose"), captures(&r, "relay/pose"));
-    assert_eq!(rel[..], src[..rel.len()]);
-    assert!(src.len() - rel.len() <= 3);
+    // The relay never stopped: it forwarded every source sample.
+    assert_relayed_one_for_one(&r);
     let rolled = events_of(&r, "swap_rolled_back");
     assert_eq!(rolled.len(), 2, "{:#?}", r.events);
     assert_eq!(rolled[0]["detail"]["old_pid"], relay);
-    assert_eq!(leftovers(&p), Vec::<String>::new());
-    let _ = std::fs::remove_dir_all(&dir);
+    assert_clean(&p, &dir);
 }
 
 #[test]
@@ -473,15 +477,12 @@ fn run_watch_swaps_a_node_when_its_config_file_or_executable_changes() {
     std::fs::rename(&tmp, &exe).unwrap();
     next_pid("swapped after the executable is replaced", pid);
     std::thread::sleep(Duration::from_millis(300));
-    let out = run.interrupt(LONG);
-    let log = text(&out);
-    assert!(out.status.success(), "{log}");
+    let (r, log) = stop_and_read(run, &file);
     assert!(
         log.contains("relay.yaml:2:1: invalid YAML"),
         "the broken config's position: {log}"
     );
     assert!(log.contains("not swapped"), "{log}");
-    let r = read_recording(&file);
     assert_contiguous("relay/pose", &seqs(&r, "relay/pose"));
     let committed = events_of(&r, "swap_committed");
     assert_eq!(committed.len(), 4, "{:#?}", r.events);
@@ -492,6 +493,5 @@ fn run_watch_swaps_a_node_when_its_config_file_or_executable_changes() {
     assert_eq!(scales, [3.0, 4.0, 5.0, 5.0]);
     assert!(committed.iter().all(|e| e["detail"]["origin"] == "watch"));
     assert_eq!(events_of(&r, "swap_refused").len(), 1, "{:#?}", r.events);
-    assert_eq!(leftovers(&p), Vec::<String>::new());
-    let _ = std::fs::remove_dir_all(&dir);
+    assert_clean(&p, &dir);
 }
