@@ -31,15 +31,18 @@ pub fn bin_dir() -> PathBuf {
 pub fn binary(package: &str, bin: &str) -> PathBuf {
     let path = bin_dir().join(bin);
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-    // Always ask cargo: it is a no-op when fresh and rebuilds a stale binary.
+    // Always ask cargo: it is a no-op when fresh and rebuilds a stale binary. `--workspace`, not
+    // `-p`: features are resolved for the packages selected, and one package alone resolves
+    // some dependencies' features differently from the whole workspace, which would build a
+    // second copy of them (minutes, cold) instead of finding `tools/test.sh`'s build fresh.
     let status = Command::new(cargo)
-        .args(["build", "--quiet", "-p", package, "--bin", bin])
+        .args(["build", "--quiet", "--workspace", "--bin", bin])
         .current_dir(workspace())
         .status()
         .expect("run cargo build");
     assert!(
         status.success(),
-        "cargo build -p {package} --bin {bin} failed"
+        "cargo build --workspace --bin {bin} (package {package}) failed"
     );
     assert!(path.exists(), "{} missing after the build", path.display());
     path

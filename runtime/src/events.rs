@@ -64,7 +64,8 @@ pub fn open_events_service(
     let name = ServiceName::new(&events_service(graph)).map_err(|e| format!("{e:?}"))?;
     node.service_builder(&name)
         .publish_subscribe::<[u8]>()
-        .max_publishers(2)
+        // The supervisor, a host's bridge (link and clock events), and room for tools.
+        .max_publishers(4)
         .max_subscribers(16)
         .history_size(EVENT_HISTORY)
         .subscriber_max_buffer_size(64)

@@ -136,8 +136,21 @@ pub const RECORDER_SLICE_QUEUE: usize = 4;
 /// Largest queue any subscriber of a fixed-size edge may ask for.
 pub const MAX_FIXED_QUEUE: usize = 16;
 
-/// Resolves every node of a checked graph into its launch description.
+/// Resolves every node of a checked graph into its launch description, all on this machine
+/// (`dexflow run GRAPH`): one recorder, no bridge.
 pub fn plan(g: &CheckedGraph) -> BTreeMap<String, NodeLaunch> {
+    plan_for(g, None, None)
+}
+
+/// The launches of one host's share of a graph (`dexflow run GRAPH --host H`): H's nodes, H's
+/// recorder (the recorded streams produced on H and those H receives), and H's bridge when an
+/// edge crosses H's boundary ([`crate::crossing`]). `endpoints` replaces the graph file's
+/// `bridge:` of H. `host: None` is [`plan`].
+pub fn plan_for(
+    g: &CheckedGraph,
+    host: Option<&str>,
+    endpoints: Option<&crate::graph::BridgeSpec>,
+) -> BTreeMap<String, NodeLaunch> {
     let graph = &g.spec.graph;
     // Edge parameters per `node/output`, from the producer's declaration and its consumers.
     let mut edges: BTreeMap<(String, String), EdgeParams> = BTreeMap::new();
@@ -262,20 +275,38 @@ pub fn plan(g: &CheckedGraph) -> BTreeMap<String, NodeLaunch> {
             },
         );
     }
+    let crossings = match host {
+        Some(_) => crate::crossing::crossings(g),
+        None => Vec::new(),
+    };
+    let received: BTreeMap<&str, &crate::crossing::Crossing> = crossings
+        .iter()
+        .filter(|c| host.is_some_and(|h| c.to.contains(h)))
+        .map(|c| (c.stream.as_str(), c))
+        .collect();
+    if let Some(h) = host {
+        plan.retain(|_, l| l.host == h);
+    }
     if let Some(r) = &g.spec.record {
         let mut inputs = BTreeMap::new();
         let mut streams = BTreeMap::new();
-        let mut host = None;
+        let mut recorder_host = host.map(str::to_owned);
         for (id, node) in &g.nodes {
             for out in &node.description.outputs {
                 let stream = format!("{id}/{}", out.name);
                 if !r.records(&stream) {
                     continue;
                 }
+                if let Some(h) = host
+                    && node.host != h
+                    && !received.contains_key(stream.as_str())
+                {
+                    continue;
+                }
                 let Some(edge) = edges.get(&(id.clone(), out.name.clone())) else {
                     continue;
                 };
-                host.get_or_insert_with(|| node.host.clone());
+                recorder_host.get_or_insert_with(|| node.host.clone());
                 streams.insert(stream.clone(), out.type_name.clone());
                 inputs.insert(
                     stream.clone(),
@@ -290,6 +321,12 @@ pub fn plan(g: &CheckedGraph) -> BTreeMap<String, NodeLaunch> {
             }
         }
         let config = crate::record::recorder::RecorderConfig {
+            bridged: inputs
+                .keys()
+                .filter(|k| received.contains_key(k.as_str()))
+                .cloned()
+                .collect(),
+            host: host.map(str::to_owned),
             spec: r.clone(),
             graph_file: g.file.display().to_string(),
             streams,
@@ -301,18 +338,107 @@ pub fn plan(g: &CheckedGraph) -> BTreeMap<String, NodeLaunch> {
                 .collect(),
         };
         let node = crate::record::recorder::RECORDER_NODE;
-        plan.insert(
-            node.to_owned(),
-            NodeLaunch {
-                operator: crate::record::recorder::RECORDER_KIND.to_owned(),
-                config: serde_json::to_value(config).unwrap_or_default(),
-                inputs,
-                host: host.unwrap_or_else(|| crate::graph::LOCAL_HOST.to_owned()),
-                ..NodeLaunch::new(graph, node)
-            },
-        );
+        if !inputs.is_empty() || host.is_none() {
+            plan.insert(
+                node.to_owned(),
+                NodeLaunch {
+                    operator: crate::record::recorder::RECORDER_KIND.to_owned(),
+                    config: serde_json::to_value(config).unwrap_or_default(),
+                    inputs,
+                    host: recorder_host.unwrap_or_else(|| crate::graph::LOCAL_HOST.to_owned()),
+                    ..NodeLaunch::new(graph, node)
+                },
+            );
+        }
+    }
+    if let Some(h) = host
+        && let Some(bridge) = bridge_launch(g, h, endpoints, &crossings, &edges)
+    {
+        plan.insert(crate::crossing::BRIDGE_NODE.to_owned(), bridge);
     }
     plan
+}
+
+/// Host `h`'s bridge: the crossing streams it sends (as inputs) and receives (as outputs).
+fn bridge_launch(
+    g: &CheckedGraph,
+    h: &str,
+    endpoints: Option<&crate::graph::BridgeSpec>,
+    crossings: &[crate::crossing::Crossing],
+    edges: &BTreeMap<(String, String), EdgeParams>,
+) -> Option<NodeLaunch> {
+    use crate::crossing::{
+        BRIDGE_KIND, BRIDGE_LEASE_MS, BRIDGE_NODE, BridgeConfig, BridgedStream, Qos,
+    };
+    let graph = &g.spec.graph;
+    let mut config = BridgeConfig {
+        host: h.to_owned(),
+        peers: Default::default(),
+        endpoints: endpoints
+            .cloned()
+            .or_else(|| g.spec.hosts.get(h).map(|s| s.bridge.clone()))
+            .unwrap_or_default(),
+        send: BTreeMap::new(),
+        receive: BTreeMap::new(),
+        lease_ms: BRIDGE_LEASE_MS,
+    };
+    let mut inputs = BTreeMap::new();
+    let mut outputs = BTreeMap::new();
+    for c in crossings {
+        let Some((node, port)) = c.stream.split_once('/') else {
+            continue;
+        };
+        let Some(edge) = edges.get(&(node.to_owned(), port.to_owned())) else {
+            continue;
+        };
+        if c.from == h {
+            config.peers.extend(c.to.iter().cloned());
+            config.send.insert(
+                c.stream.clone(),
+                BridgedStream {
+                    type_name: c.type_name.clone(),
+                    qos: c.qos,
+                    peers: c.to.clone(),
+                },
+            );
+            inputs.insert(
+                c.stream.clone(),
+                InputLaunch {
+                    edge: edge.clone(),
+                    // Reliable: room for what arrives while a send blocks; latest: the newest.
+                    queue: match c.qos {
+                        Qos::Reliable => edge.buffer,
+                        Qos::Latest => 1,
+                    },
+                    deadline_ns: None,
+                    trigger: true,
+                    from: c.stream.clone(),
+                },
+            );
+        } else if c.to.contains(h) {
+            config.peers.insert(c.from.clone());
+            config.receive.insert(
+                c.stream.clone(),
+                BridgedStream {
+                    type_name: c.type_name.clone(),
+                    qos: c.qos,
+                    peers: [c.from.clone()].into(),
+                },
+            );
+            outputs.insert(c.stream.clone(), edge.clone());
+        }
+    }
+    if inputs.is_empty() && outputs.is_empty() {
+        return None;
+    }
+    Some(NodeLaunch {
+        operator: BRIDGE_KIND.to_owned(),
+        config: serde_json::to_value(config).unwrap_or_default(),
+        inputs,
+        outputs,
+        host: h.to_owned(),
+        ..NodeLaunch::new(graph, BRIDGE_NODE)
+    })
 }
 
 fn ms_to_ns(ms: f64) -> u64 {

@@ -5,6 +5,7 @@
 pub mod catalog;
 pub mod clock;
 pub mod control;
+pub mod crossing;
 pub mod events;
 pub mod graph;
 pub mod histogram;

@@ -109,6 +109,11 @@ pub trait OutputPort {
     /// hot-swap standby gets the latest value of a stream that has not published since it
     /// subscribed). Called with the statistics, off the step.
     fn connect_new_subscribers(&self);
+
+    /// From now on, keep a non-zero publish stamp that `fill` / `stamp` wrote instead of
+    /// stamping the send: a bridge republishing another host's sample keeps its header whole, so
+    /// a reader's publish-to-receive latency spans the network.
+    fn relay_publish_stamps(&mut self);
 }
 
 /// A send failed.
@@ -323,6 +328,8 @@ struct TypedOutput<
     publisher: Publisher<S, P, U>,
     notifier: Notifier<S>,
     max_len: usize,
+    /// Keep the publish stamp the sample arrived with (a bridge relaying another host's sample).
+    relay: bool,
 }
 
 fn open_fixed_input<S: Service + 'static, M: Message>(
@@ -412,6 +419,7 @@ fn open_fixed_output<S: Service + 'static, M: Message>(
         publisher,
         notifier,
         max_len: 1,
+        relay: false,
     }))
 }
 
@@ -448,6 +456,7 @@ fn open_slice_output<S: Service + 'static, M: SliceMessage>(
         publisher,
         notifier,
         max_len: p.max_slice_len.max(1),
+        relay: false,
     }))
 }
 
@@ -562,7 +571,9 @@ impl<S: Service + 'static, M: Message> OutputPort for TypedOutput<S, M, ()> {
         let mut sample = unsafe { sample.assume_init() };
         let h = sample.payload_mut().header_mut();
         stamp(h);
-        h.publish_ns = now_ns();
+        if !self.relay || h.publish_ns == 0 {
+            h.publish_ns = now_ns();
+        }
         sample.send().map_err(|_| SendFailure::Transport)?;
         let _ = self.notifier.notify();
         Ok(())
@@ -570,6 +581,9 @@ impl<S: Service + 'static, M: Message> OutputPort for TypedOutput<S, M, ()> {
     fn connect_new_subscribers(&self) {
         use iceoryx2::port::update_connections::UpdateConnections;
         let _ = self.publisher.update_connections();
+    }
+    fn relay_publish_stamps(&mut self) {
+        self.relay = true;
     }
 }
 
@@ -603,7 +617,9 @@ where
         let mut sample = unsafe { sample.assume_init() };
         let h = sample.user_header_mut().header_mut();
         stamp(h);
-        h.publish_ns = now_ns();
+        if !self.relay || h.publish_ns == 0 {
+            h.publish_ns = now_ns();
+        }
         sample.send().map_err(|_| SendFailure::Transport)?;
         let _ = self.notifier.notify();
         Ok(())
@@ -611,6 +627,9 @@ where
     fn connect_new_subscribers(&self) {
         use iceoryx2::port::update_connections::UpdateConnections;
         let _ = self.publisher.update_connections();
+    }
+    fn relay_publish_stamps(&mut self) {
+        self.relay = true;
     }
 }
 

@@ -96,7 +96,7 @@ pub struct InputStats {
 unsafe impl Plain for InputStats {}
 
 /// Most reject reasons a node reports.
-pub const MAX_REPORTED_REJECTS: usize = 8;
+pub const MAX_REPORTED_REJECTS: usize = 16;
 
 /// How many input samples an operator rejected for one reason.
 #[repr(C)]

@@ -16,7 +16,7 @@ use iceoryx2::prelude::*;
 
 use crate::control::{self, ControlResponse, MAX_NODES, NodeStatus, command, supervised_state};
 use crate::graph::{CheckedGraph, RestartPolicy};
-use crate::launch::{LAUNCH_ENV, NodeLaunch, PREFIX_ENV, plan};
+use crate::launch::{LAUNCH_ENV, NodeLaunch, PREFIX_ENV};
 use crate::node_main::{
     STOP, iceoryx_config, install_stop_handlers, quiet_iceoryx, remove_domain_counter_if_unused,
 };
@@ -46,6 +46,9 @@ pub struct RunOptions {
     pub bench: bool,
     /// Swap a node when its executable or config file changes on disk (`dexflow run --watch`).
     pub watch: bool,
+    /// With `host`: the bridge's Zenoh endpoints, in place of the graph file's `bridge:` of that
+    /// host (`dexflow run --listen / --connect`).
+    pub endpoints: Option<crate::graph::BridgeSpec>,
 }
 
 /// Why a run failed.
@@ -299,19 +302,19 @@ pub fn run(graph: &CheckedGraph, opts: &RunOptions) -> Result<RunSummary, RunErr
         .map_err(|e| sys(&e))?;
     sweep(&node);
 
-    let mut launches = plan(graph);
+    let mut launches =
+        crate::launch::plan_for(graph, opts.host.as_deref(), opts.endpoints.as_ref());
     launches.retain(|id, _| !opts.exclude.contains(id));
     for l in launches.values_mut() {
         l.bench = opts.bench;
     }
-    if let Some(h) = &opts.host {
-        launches.retain(|_, l| &l.host == h);
-        if launches.is_empty() {
-            return Err(RunError::NothingToRun {
-                graph: name.clone(),
-                host: h.clone(),
-            });
-        }
+    if let Some(h) = &opts.host
+        && !graph.nodes.values().any(|n| &n.host == h)
+    {
+        return Err(RunError::NothingToRun {
+            graph: name.clone(),
+            host: h.clone(),
+        });
     }
     let control = control::control_port_factory(&node, name).map_err(RunError::System)?;
     let server = control.server_builder().create().map_err(|e| sys(&e))?;
@@ -680,7 +683,9 @@ impl Watch {
         let mut files = crate::watch::FileWatch::new();
         let mut listed = Vec::new();
         for (id, n) in nodes {
-            if n.launch.operator == crate::record::recorder::RECORDER_KIND {
+            if n.launch.operator == crate::record::recorder::RECORDER_KIND
+                || n.launch.operator == crate::crossing::BRIDGE_KIND
+            {
                 continue;
             }
             if let Some(exe) = &n.launch.exe {

@@ -9,6 +9,7 @@ use dexflow_runtime::graph::{
     CheckedGraph, Diagnostic, check, check_file, check_str, load_str, load_str_partial,
     render_diagnostics,
 };
+use dexflow_runtime::record::codec::Kind;
 use serde::Deserialize;
 use serde::de::DeserializeOwned;
 
@@ -109,7 +110,14 @@ fn parse<T: DeserializeOwned>(config: &serde_json::Value) -> Result<(), ConfigEr
 
 impl Catalog for TestCatalog {
     fn kinds(&self) -> Vec<&'static str> {
-        vec!["merge.add", "sink.log", "source.counter", "transform.scale"]
+        vec![
+            "merge.add",
+            "sink.log",
+            "sink.pose",
+            "source.counter",
+            "source.pose",
+            "transform.scale",
+        ]
     }
 
     fn describe(
@@ -136,6 +144,17 @@ impl Catalog for TestCatalog {
             "sink.log" => (
                 parse::<LogConfig>(config),
                 vec![port("value", COUNT, true), port("extra", POSE, false)],
+                vec![],
+            ),
+            // A real dexflow type, which the bridge carries between hosts.
+            "source.pose" => (
+                parse::<CounterConfig>(config),
+                vec![],
+                vec![port("pose", &Kind::Pose.type_name(), false)],
+            ),
+            "sink.pose" => (
+                parse::<LogConfig>(config),
+                vec![port("pose", &Kind::Pose.type_name(), true)],
                 vec![],
             ),
             _ => return None,
@@ -202,7 +221,8 @@ fn fixture(name: &str) -> PathBuf {
         .join(name)
 }
 
-const KINDS: &str = "`merge.add`, `sink.log`, `source.counter`, `transform.scale`";
+const KINDS: &str =
+    "`merge.add`, `sink.log`, `sink.pose`, `source.counter`, `source.pose`, `transform.scale`";
 
 // ---------------------------------------------------------------------------------------------
 // Valid graphs.
@@ -772,6 +792,96 @@ fn hosts() {
         all[0].help.as_deref(),
         Some("add `host:` with one of `nuc`, `workstation`")
     );
+}
+
+#[test]
+fn an_edge_between_hosts_must_be_of_a_type_the_bridge_carries() {
+    let all = expect(
+        &[
+            "graph: g",
+            "hosts: { nuc: {}, workstation: {} }",
+            "nodes:",
+            "  c: { operator: source.counter, rate_hz: 1, host: nuc }",
+            "  l: { operator: sink.log, host: workstation, inputs: { value: c/count } }",
+        ],
+        &[(
+            5,
+            64,
+            "input `value` of node `l` (host `workstation`) comes from `c/count` on host `nuc`, and its type `test.Count.v1` cannot cross hosts",
+        )],
+    );
+    let help = all[0].help.as_deref().unwrap();
+    assert!(
+        help.contains(&format!("`{}`", Kind::Rgbd.type_name())),
+        "{help}"
+    );
+    assert!(help.ends_with("place `c` and `l` on one host"), "{help}");
+    // The same edge within one host, and a crossing of a dexflow type, are fine.
+    checked(&[
+        "graph: g",
+        "hosts: { nuc: {}, workstation: {} }",
+        "nodes:",
+        "  c: { operator: source.counter, rate_hz: 1, host: nuc }",
+        "  l: { operator: sink.log, host: nuc, inputs: { value: c/count } }",
+        "  p: { operator: source.pose, rate_hz: 1, host: nuc }",
+        "  q: { operator: sink.pose, host: workstation, inputs: { pose: p/pose } }",
+    ]);
+}
+
+#[test]
+fn two_hosts_that_share_an_edge_must_be_able_to_meet() {
+    let edge = [
+        "  p: { operator: source.pose, rate_hz: 1, host: nuc }",
+        "  q: { operator: sink.pose, host: workstation, inputs: { pose: p/pose } }",
+    ];
+    let with = |hosts: &[&str]| -> Vec<String> {
+        let mut l: Vec<String> = vec!["graph: g".into(), "hosts:".into()];
+        l.extend(hosts.iter().map(|h| h.to_string()));
+        l.push("nodes:".into());
+        l.extend(edge.iter().map(|e| e.to_string()));
+        l
+    };
+    let lines = |v: &[String]| v.iter().map(String::as_str).collect::<Vec<_>>().join("\n");
+    // Discovery on both sides, or one listening where the other connects.
+    for hosts in [
+        vec!["  nuc: {}", "  workstation: {}"],
+        vec![
+            "  nuc: { bridge: { listen: [tcp/0.0.0.0:7447] } }",
+            "  workstation: { bridge: { connect: [tcp/10.0.0.1:7447] } }",
+        ],
+    ] {
+        let text = lines(&with(&hosts));
+        check_text(Path::new("g.yaml"), &(text + "\n")).unwrap();
+    }
+    // Both listen: nobody connects.
+    let text = lines(&with(&[
+        "  nuc: { bridge: { listen: [tcp/0.0.0.0:7447] } }",
+        "  workstation: { bridge: { listen: [tcp/0.0.0.0:7448] } }",
+    ]));
+    let e = check_text(Path::new("g.yaml"), &(text + "\n")).unwrap_err();
+    assert_eq!(
+        summary(&e),
+        [(
+            4,
+            3,
+            "hosts `nuc` and `workstation` share `p/pose`, but their bridges cannot find each other".to_owned()
+        )]
+    );
+    // Endpoints are checked where they are written.
+    let text = lines(&with(&[
+        "  nuc: { bridge: { listen: [udp/0.0.0.0:7447, tcp/0.0.0.0] } }",
+        "  workstation: { bridge: { connect: [tcp/10.0.0.1:7447] } }",
+    ]));
+    let e = check_text(Path::new("g.yaml"), &(text + "\n")).unwrap_err();
+    let got = summary(&e);
+    assert_eq!(got.len(), 2, "{got:?}");
+    assert_eq!((got[0].0, got[0].1), (3, 29));
+    assert!(
+        got[0].2.contains("protocol `udp` is not available"),
+        "{got:?}"
+    );
+    assert_eq!((got[1].0, got[1].1), (3, 47));
+    assert!(got[1].2.contains("has no port"), "{got:?}");
 }
 
 #[test]

@@ -169,6 +169,7 @@ fn recorder_launch(
     let graph_file = dir.join(format!("{graph}.yaml"));
     std::fs::write(&graph_file, format!("graph: {graph}\nnodes: {{}}\n")).unwrap();
     let config = RecorderConfig {
+        host: None,
         spec,
         graph_file: graph_file.display().to_string(),
         streams: streams
@@ -176,6 +177,7 @@ fn recorder_launch(
             .map(|(name, _)| (name.to_string(), Kind::Pose.type_name()))
             .collect(),
         node_configs: BTreeMap::new(),
+        bridged: Default::default(),
     };
     NodeLaunch {
         operator: recorder::RECORDER_KIND.to_owned(),

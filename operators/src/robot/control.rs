@@ -23,6 +23,10 @@
 //! false again:
 //! - no robot state yet, or the latest is older than `max_state_age_ms` (or not finite);
 //! - no plan yet, or the chunk's observations are older than `max_plan_age_ms`;
+//! - `human` is connected (the human's stream, watched: human-in-the-loop correction across two
+//!   machines) and lost: never received, past its input `deadline_ms`, or its capture stamp
+//!   older than `max_human_age_ms`. A cut link to the human's machine stops the robot within
+//!   that deadline, and it resumes when the stream returns;
 //! - the goal is not finite, a hand joint is out of its limits, or the arm IK cannot reach the
 //!   wrist goal;
 //! - the goal would put a hand into the table: a capsule around the hand at the goal pose comes
@@ -109,6 +113,10 @@ pub struct ControllerConfig {
     /// A chunk whose observations are older than this holds the robot, ms.
     #[serde(default = "default_max_plan_age_ms")]
     pub max_plan_age_ms: f64,
+    /// With `human` connected: a human sample older than this (by its capture stamp) holds the
+    /// robot, ms.
+    #[serde(default = "default_max_human_age_ms")]
+    pub max_human_age_ms: f64,
     /// A request unanswered for this long may be sent again, ms (below `max_plan_age_ms`, so a
     /// lost answer is asked for again before the plan runs out).
     #[serde(default = "default_request_timeout_ms")]
@@ -120,6 +128,9 @@ pub struct ControllerConfig {
 
 fn default_max_state_age_ms() -> f64 {
     150.0
+}
+fn default_max_human_age_ms() -> f64 {
+    250.0
 }
 fn default_max_plan_age_ms() -> f64 {
     2000.0
@@ -146,10 +157,12 @@ pub enum HoldReason {
     Unreachable,
     /// The goal puts a hand into the table.
     Table,
+    /// The watched human stream is lost (never received, or past its deadline).
+    HumanLost,
 }
 
 /// Every hold reason, in [`HoldReason`] order, with its counter's name.
-pub const HOLD_REASONS: [(HoldReason, &str); 7] = [
+pub const HOLD_REASONS: [(HoldReason, &str); 8] = [
     (HoldReason::NoState, "hold_no_state"),
     (HoldReason::StaleState, "hold_stale_state"),
     (HoldReason::NoPlan, "hold_no_plan"),
@@ -157,6 +170,7 @@ pub const HOLD_REASONS: [(HoldReason, &str); 7] = [
     (HoldReason::InvalidTarget, "hold_invalid_target"),
     (HoldReason::Unreachable, "hold_unreachable"),
     (HoldReason::Table, "hold_table"),
+    (HoldReason::HumanLost, "hold_human_lost"),
 ];
 
 /// The current plan: a copy of the chunk and where in it the goal is.
@@ -177,10 +191,11 @@ pub struct Controller {
     config: ControllerConfig,
     state_in: Input<RobotState>,
     actions_in: Input<ActionChunk>,
+    human_in: Input<RobotCommand>,
     command_out: Output<RobotCommand>,
     request_out: Output<RobotState>,
     reasons: Reasons,
-    hold_counters: [RejectReason; 7],
+    hold_counters: [RejectReason; 8],
     bad_chunk: RejectReason,
     state_check: validate::Stream,
     requery: Requery,
@@ -431,6 +446,7 @@ impl Operator for Controller {
         validate::positive_ms(&[
             ("max_state_age_ms", config.max_state_age_ms),
             ("max_plan_age_ms", config.max_plan_age_ms),
+            ("max_human_age_ms", config.max_human_age_ms),
             ("request_timeout_ms", config.request_timeout_ms),
         ])?;
         let t = &config.table;
@@ -461,6 +477,7 @@ impl Operator for Controller {
                 .map_err(|e| InitError::config("requery", e.to_string()))?,
             state_in: ports.input("state"),
             actions_in: ports.optional_input("actions"),
+            human_in: ports.optional_input("human"),
             command_out: ports.output("command"),
             request_out: ports.output("request"),
             reasons: Reasons::declare(ports),
@@ -552,6 +569,20 @@ impl Operator for Controller {
                 Some(_) => None,
             }
         };
+        if !matches!(hold, Some(HoldReason::NoState | HoldReason::StaleState))
+            && ctx.is_connected(&self.human_in)
+        {
+            let max_human_age = (self.config.max_human_age_ms * 1e6) as u64;
+            // A stamp from the future (beyond the age limit) is as untrustworthy as an old one.
+            let lost = ctx.is_stale(&self.human_in)
+                || ctx.input(&self.human_in).is_none_or(|h| {
+                    now.saturating_sub(h.header.capture_ns) > max_human_age
+                        || h.header.capture_ns.saturating_sub(now) > max_human_age
+                });
+            if lost {
+                hold = Some(HoldReason::HumanLost);
+            }
+        }
         if hold.is_none() {
             self.prepare_goal();
             hold = self.plan.as_ref().and_then(|p| p.fault);

@@ -141,6 +141,7 @@ pub fn check(graph: &LoadedGraph, catalog: &dyn Catalog) -> Result<CheckedGraph,
         }
     }
     c.edges(&described);
+    c.crossings(&described, &hosts);
     c.cycles();
     c.record(&described);
 
@@ -300,6 +301,114 @@ impl<'g> Checker<'g> {
             placed.insert(id.as_str(), host);
         }
         placed
+    }
+
+    /// Host names, bridge endpoints, and every edge between two hosts: its type must be one the
+    /// bridge carries, and the two hosts' bridges must be able to find each other.
+    fn crossings(
+        &mut self,
+        described: &BTreeMap<&str, OperatorDescription>,
+        hosts: &BTreeMap<&'g str, String>,
+    ) {
+        use crate::crossing::{check_endpoint, hosts_meet};
+        use crate::record::codec::Kind;
+        let spec = &self.graph.spec;
+        for (h, host) in &spec.hosts {
+            if !valid_name(h) {
+                self.error(
+                    self.key_at(&[key("hosts"), key(h)]),
+                    format!("invalid host name `{h}`"),
+                    NAME_HELP,
+                );
+            }
+            for (field, list) in [
+                ("listen", &host.bridge.listen),
+                ("connect", &host.bridge.connect),
+            ] {
+                for (i, e) in list.iter().enumerate() {
+                    let checked = check_endpoint(e).and_then(|()| {
+                        if field == "connect" && e.ends_with(":0") {
+                            Err(format!(
+                                "endpoint `{e}`: port 0 cannot be connected to (it means any free port, for `listen`)"
+                            ))
+                        } else {
+                            Ok(())
+                        }
+                    });
+                    if let Err(why) = checked {
+                        self.error(
+                            self.at(&[
+                                key("hosts"),
+                                key(h),
+                                key("bridge"),
+                                key(field),
+                                PathSegment::Index(i),
+                            ]),
+                            why,
+                            "e.g. `listen: [tcp/0.0.0.0:7447]` on one host and `connect: [tcp/<its address>:7447]` on the other",
+                        );
+                    }
+                }
+            }
+        }
+        // Host pairs that share an edge, with the first such edge (for the message).
+        let mut pairs: BTreeMap<(String, String), String> = BTreeMap::new();
+        for (id, node) in &spec.nodes {
+            let Some(to) = hosts.get(id.as_str()) else {
+                continue;
+            };
+            for (name, input) in &node.inputs {
+                let Some((src, out)) = input.source() else {
+                    continue;
+                };
+                let Some(from) = hosts.get(src) else {
+                    continue;
+                };
+                if from == to {
+                    continue;
+                }
+                let Some(o) = described.get(src).and_then(|d| d.output(out)) else {
+                    continue;
+                };
+                if Kind::of_type_name(&o.type_name).is_none() {
+                    let carried: Vec<String> = Kind::ALL.iter().map(|k| k.type_name()).collect();
+                    self.error(
+                        self.at(&node_path(id, &["inputs", name])),
+                        format!(
+                            "input `{name}` of node `{id}` (host `{to}`) comes from `{src}/{out}` on host `{from}`, and its type `{}` cannot cross hosts",
+                            o.type_name
+                        ),
+                        format!(
+                            "the bridge carries {}; place `{src}` and `{id}` on one host",
+                            backticked(&carried)
+                        ),
+                    );
+                    continue;
+                }
+                let pair = if from < to {
+                    (from.clone(), to.clone())
+                } else {
+                    (to.clone(), from.clone())
+                };
+                pairs.entry(pair).or_insert_with(|| format!("{src}/{out}"));
+            }
+        }
+        for ((a, b), stream) in pairs {
+            let (Some(ha), Some(hb)) = (spec.hosts.get(&a), spec.hosts.get(&b)) else {
+                continue;
+            };
+            if !hosts_meet(&ha.bridge, &hb.bridge) {
+                self.error(
+                    self.key_at(&[key("hosts"), key(&b)]),
+                    format!(
+                        "hosts `{a}` and `{b}` share `{stream}`, but their bridges cannot find each other"
+                    ),
+                    format!(
+                        "give `{a}` a `bridge: {{ listen: [tcp/0.0.0.0:7447] }}` and `{b}` a `bridge: {{ connect: [tcp/<{a}'s address>:7447] }}` (or the other way round), or give neither any endpoint (discovery on the LAN)"
+                    ),
+                );
+            }
+        }
     }
 
     /// Rates, deadlines, RT priority, ready timeout and queue sizes.

@@ -32,6 +32,32 @@ pub struct HostSpec {
     /// Free text.
     #[serde(default)]
     pub description: Option<String>,
+    /// How this host's bridge reaches the others, for the edges that cross hosts (Zenoh
+    /// endpoints). Absent or empty: discovery on the LAN (Zenoh's multicast scouting).
+    #[serde(default)]
+    pub bridge: BridgeSpec,
+}
+
+/// Zenoh endpoints of one host's bridge (`tcp/<address>:<port>`). Two hosts that share an edge
+/// meet when one listens where the other connects, or, when neither gives endpoints, by
+/// multicast discovery on the LAN. `dexflow run --listen / --connect` replace them.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct BridgeSpec {
+    /// Endpoints this host accepts connections on, e.g. `tcp/0.0.0.0:7447`.
+    #[serde(default)]
+    pub listen: Vec<String>,
+    /// Endpoints of other hosts this host connects to (and reconnects to after a cut), e.g.
+    /// `tcp/192.168.1.10:7447`.
+    #[serde(default)]
+    pub connect: Vec<String>,
+}
+
+impl BridgeSpec {
+    /// Whether no endpoint is given (LAN discovery).
+    pub fn is_discovery(&self) -> bool {
+        self.listen.is_empty() && self.connect.is_empty()
+    }
 }
 
 /// One node: an operator instance in its own process.

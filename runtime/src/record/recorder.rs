@@ -46,6 +46,10 @@ pub const RECORDER_NODE: &str = "recorder";
 /// The recorder node's config (in its launch), made by [`crate::launch::plan`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RecorderConfig {
+    /// The host this recorder runs on, for a graph run one host at a time (`dexflow run --host`):
+    /// `{host}` in the path, or `-<host>` before its extension when the path has no `{host}`.
+    #[serde(default)]
+    pub host: Option<String>,
     /// The graph's `record:` section.
     pub spec: RecordSpec,
     /// The graph file (attached to every file).
@@ -54,6 +58,10 @@ pub struct RecorderConfig {
     pub streams: BTreeMap<String, String>,
     /// Every node's config, by node (for the calibration attachment).
     pub node_configs: BTreeMap<String, serde_json::Value>,
+    /// Recorded streams this host receives from another host through its bridge: their
+    /// sequence gaps are samples the link lost (`link_lost`), not the recorder's drops.
+    #[serde(default)]
+    pub bridged: std::collections::BTreeSet<String>,
 }
 
 /// Per-stream counts.
@@ -65,6 +73,9 @@ pub struct StreamCounts {
     pub lost: u64,
     /// Samples dropped because the writer was too far behind (`queue_mb`).
     pub queue_full: u64,
+    /// For a stream received from another host: samples that never reached this host (the
+    /// link was down or congested; the bridge's `stream_gap` and `link_down` events say when).
+    pub link_lost: u64,
 }
 
 impl StreamCounts {
@@ -132,6 +143,8 @@ struct Stream {
     kind: Kind,
     port: Box<dyn InputPort>,
     last_seq: Option<u64>,
+    /// Received from another host through the bridge.
+    bridged: bool,
 }
 
 /// Moves every sample waiting on the events `subscriber` into the writer's queue; returns
@@ -242,6 +255,7 @@ pub fn record(
             kind,
             port,
             last_seq: None,
+            bridged: config.bridged.contains(name),
         });
     }
     let stats_service = open_stats_service(&node, &graph, &launch.node)?;
@@ -311,7 +325,11 @@ pub fn record(
                 s.last_seq = Some(seq);
                 let size = sample.size();
                 let mut c = counts.lock().unwrap_or_else(|p| p.into_inner());
-                c[i].lost += gap;
+                if s.bridged {
+                    c[i].link_lost += gap;
+                } else {
+                    c[i].lost += gap;
+                }
                 if queued.load(Ordering::Relaxed) + size > budget {
                     c[i].queue_full += 1;
                     continue;
@@ -394,6 +412,12 @@ pub fn record(
                 s.name, c.lost, c.queue_full, c.written
             );
         }
+        if c.link_lost > 0 {
+            eprintln!(
+                "recorder: `{}` (from another host): {} samples never reached this host (link down or congested)",
+                s.name, c.link_lost
+            );
+        }
         dropped += c.dropped();
     }
     if dropped == 0 {
@@ -422,6 +446,29 @@ pub fn record(
         );
     }
     Ok(files)
+}
+
+/// The path pattern of one host's recording: `{host}` replaced, or `-<host>` added before the
+/// extension when the pattern has no `{host}` (so two hosts never write the same file name).
+pub fn host_pattern(pattern: &str, host: Option<&str>) -> String {
+    let Some(h) = host else {
+        return pattern.replace("{host}", crate::graph::LOCAL_HOST);
+    };
+    if pattern.contains("{host}") {
+        return pattern.replace("{host}", h);
+    }
+    let path = Path::new(pattern);
+    match (path.file_stem(), path.extension()) {
+        (Some(stem), Some(ext)) => path
+            .with_file_name(format!(
+                "{}-{h}.{}",
+                stem.to_string_lossy(),
+                ext.to_string_lossy()
+            ))
+            .display()
+            .to_string(),
+        _ => format!("{pattern}-{h}"),
+    }
 }
 
 /// The path of file `index` of a recording (`index` only matters when splitting).
@@ -529,8 +576,9 @@ fn mcap_err(path: &Path, e: impl std::fmt::Display) -> String {
 impl Recording<'_> {
     fn open(&mut self, counts: &[StreamCounts]) -> Result<OpenFile, String> {
         let spec = &self.config.spec;
+        let pattern = host_pattern(&spec.path, self.config.host.as_deref());
         let mut path = file_path(
-            &spec.path,
+            &pattern,
             self.graph,
             &self.time.0,
             spec.split.is_some(),
@@ -730,6 +778,12 @@ impl Recording<'_> {
                 (now.written - then.written).to_string(),
             );
             detail.insert(format!("{name}/lost"), (now.lost - then.lost).to_string());
+            if self.config.bridged.contains(name) {
+                detail.insert(
+                    format!("{name}/link_lost"),
+                    (now.link_lost - then.link_lost).to_string(),
+                );
+            }
             detail.insert(
                 format!("{name}/queue_full"),
                 (now.queue_full - then.queue_full).to_string(),
@@ -809,7 +863,7 @@ fn file_name(p: &Path) -> String {
         .unwrap_or_default()
 }
 
-const STATUS_SCHEMA: &str = r#"{"type":"object","title":"dexflow recorder status","properties":{"elapsed_s":{"type":"number"},"queued_bytes":{"type":"integer"},"streams":{"type":"object","additionalProperties":{"type":"object","properties":{"written":{"type":"integer"},"lost":{"type":"integer"},"queue_full":{"type":"integer"}}}}}}"#;
+const STATUS_SCHEMA: &str = r#"{"type":"object","title":"dexflow recorder status","properties":{"elapsed_s":{"type":"number"},"queued_bytes":{"type":"integer"},"streams":{"type":"object","additionalProperties":{"type":"object","properties":{"written":{"type":"integer"},"lost":{"type":"integer"},"queue_full":{"type":"integer"},"link_lost":{"type":"integer"}}}}}}"#;
 
 fn write_loop(
     rx: Receiver<Item>,

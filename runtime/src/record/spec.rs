@@ -33,9 +33,11 @@ pub struct SplitSpec {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RecordSpec {
-    /// Output file. `{graph}` and `{time}` (UTC, `YYYYMMDD-HHMMSS`) are replaced; relative paths
-    /// are relative to the working directory of `dexflow run`. With `split`, files are numbered
-    /// `<stem>_000.mcap`, `<stem>_001.mcap`, ...
+    /// Output file. `{graph}`, `{time}` (UTC, `YYYYMMDD-HHMMSS`) and `{host}` are replaced;
+    /// relative paths are relative to the working directory of `dexflow run`. A host's share of
+    /// a graph (`dexflow run --host H`) writes its own file: without `{host}` in the path, `-H`
+    /// is added before the extension. With `split`, files are numbered `<stem>_000.mcap`,
+    /// `<stem>_001.mcap`, ...
     #[serde(default = "default_path")]
     pub path: String,
     /// Streams to record, as `node/output` or `node/*`; all streams when absent.

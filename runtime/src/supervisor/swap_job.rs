@@ -291,6 +291,14 @@ impl Swaps {
                 ),
             );
         }
+        if n.launch.operator == crate::crossing::BRIDGE_KIND {
+            return refuse(
+                self,
+                format!(
+                    "`{name}` is this host's bridge to the other hosts, which cannot be swapped (it restarts by itself if it fails; Zenoh reconnects)"
+                ),
+            );
+        }
         if self.jobs.contains_key(&name) {
             return refuse(self, format!("a swap of `{name}` is already in progress"));
         }

@@ -79,6 +79,7 @@ fn run_graph(o: &Options, g: &CheckedGraph, record: bool) -> Result<RunResult> {
         exclude: Default::default(),
         bench: false,
         watch: false,
+        endpoints: None,
     };
     let name = g.spec.graph.clone();
     let g2 = g.clone();

@@ -741,6 +741,7 @@ pub fn run(mut o: Options) -> Result<ExitCode> {
         exclude: Default::default(),
         bench: false,
         watch: false,
+        endpoints: None,
     };
     let g2 = o.graph.clone();
     let sup = std::thread::spawn(move || supervisor::run(&g2, &run_opts));

@@ -1,5 +1,6 @@
 //! `dexflow`: check, run and inspect dataflow graphs.
 
+mod bench_bridge;
 mod bench_graph;
 mod bench_ik;
 mod bench_policy;
@@ -41,9 +42,18 @@ enum Cmd {
     Run {
         /// Graph file.
         file: PathBuf,
-        /// Start only the nodes placed on this host.
+        /// Start only the nodes placed on this host, with this host's recorder and, when an edge
+        /// crosses hosts, its Zenoh bridge. Without it every node runs on this machine.
         #[arg(long)]
         host: Option<String>,
+        /// With `--host`: the bridge listens on this Zenoh endpoint (`tcp/<address>:<port>`;
+        /// repeatable), in place of the graph file's `bridge:` of that host.
+        #[arg(long, requires = "host", value_name = "ENDPOINT")]
+        listen: Vec<String>,
+        /// With `--host`: the bridge connects to this Zenoh endpoint (repeatable; it reconnects
+        /// by itself after a cut), in place of the graph file's `bridge:` of that host.
+        #[arg(long, requires = "host", value_name = "ENDPOINT")]
+        connect: Vec<String>,
         /// Stop after this long (e.g. `10s`, `500ms`, `2m`).
         #[arg(long = "for", value_parser = parse_duration)]
         duration: Option<Duration>,
@@ -318,6 +328,21 @@ enum BenchCmd {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// The bridge between hosts: poses, RGB-D frames and point clouds across two hosts (two
+    /// iceoryx2 domains joined by two bridges over Zenoh TCP on loopback) beside the same
+    /// streams within one host: publish-to-receive latency at their rates, then throughput, in
+    /// one run.
+    Bridge {
+        /// Length of the latency phase.
+        #[arg(long = "for", value_parser = parse_duration, default_value = "10s")]
+        duration: Duration,
+        /// Length of each stream's throughput phase.
+        #[arg(long, value_parser = parse_duration, default_value = "3s")]
+        saturate: Duration,
+        /// Also write the figures as JSON (`dexflow.bench.bridge.v1`) here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Hot swap under load: runs a graph (without recording), swaps one node again and again,
     /// and reports each swap's phases, the time to the new process's first sample, the largest
     /// gap in the node's outputs and downstream (against as long a window without a swap, in the
@@ -452,6 +477,7 @@ fn replay(
         exclude: replaced.clone(),
         bench: false,
         watch: false,
+        endpoints: None,
     };
     let graph_name = g.spec.graph.clone();
     let expected = g.nodes.len() - replaced.len() + usize::from(g.spec.record.is_some());
@@ -653,12 +679,15 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let mut errors = 0;
             for f in &files {
                 match load_checked(f) {
-                    Ok(g) => println!(
-                        "{}: ok: graph `{}`, {} nodes",
-                        f.display(),
-                        g.spec.graph,
-                        g.nodes.len()
-                    ),
+                    Ok(g) => {
+                        println!(
+                            "{}: ok: graph `{}`, {} nodes",
+                            f.display(),
+                            g.spec.graph,
+                            g.nodes.len()
+                        );
+                        print_placement(&g);
+                    }
                     Err(n) => errors += n,
                 }
             }
@@ -671,6 +700,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Cmd::Run {
             file,
             host,
+            listen,
+            connect,
             duration,
             summary,
             record,
@@ -681,6 +712,24 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 bail!("`{}` has errors; nothing was started", file.display());
             };
             set_recording(&mut g, record, no_record);
+            if let Some(h) = &host
+                && !g.nodes.values().any(|n| &n.host == h)
+            {
+                let hosts: std::collections::BTreeSet<&str> =
+                    g.nodes.values().map(|n| n.host.as_str()).collect();
+                bail!(
+                    "no node of `{}` is placed on host `{h}` (its hosts: {})",
+                    file.display(),
+                    hosts.into_iter().collect::<Vec<_>>().join(", ")
+                );
+            }
+            let mut endpoints = None;
+            if !listen.is_empty() || !connect.is_empty() {
+                for e in listen.iter().chain(&connect) {
+                    dexflow_runtime::crossing::check_endpoint(e).map_err(anyhow::Error::msg)?;
+                }
+                endpoints = Some(dexflow_runtime::graph::BridgeSpec { listen, connect });
+            }
             let opts = dexflow_runtime::supervisor::RunOptions {
                 host,
                 duration,
@@ -689,6 +738,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 exclude: Default::default(),
                 bench: false,
                 watch,
+                endpoints,
             };
             let s = dexflow_runtime::supervisor::run(&g, &opts)?;
             if summary {
@@ -792,6 +842,19 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
         Cmd::Bench {
             what:
+                Some(BenchCmd::Bridge {
+                    duration,
+                    saturate,
+                    json,
+                }),
+            ..
+        } => bench_bridge::run(bench_bridge::Options {
+            duration,
+            saturate,
+            json,
+        }),
+        Cmd::Bench {
+            what:
                 Some(BenchCmd::Swap {
                     graph,
                     node,
@@ -862,6 +925,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let launch: dexflow_runtime::launch::NodeLaunch = serde_json::from_str(&text)
                 .context("DEXFLOW_NODE_LAUNCH is not a node launch description")?;
             let kind = launch.operator.clone();
+            if kind == dexflow_runtime::crossing::BRIDGE_KIND {
+                let code = dexflow_bridge::run(launch);
+                return Ok(ExitCode::from(code.clamp(0, 255) as u8));
+            }
             if kind == dexflow_runtime::record::recorder::RECORDER_KIND {
                 let code = dexflow_runtime::record::recorder::run(launch);
                 return Ok(ExitCode::from(code.clamp(0, 255) as u8));
@@ -917,6 +984,49 @@ fn run(cli: Cli) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+    }
+}
+
+/// `dexflow check` of a graph on several hosts: each host's nodes and every crossing edge with
+/// how the bridge carries it.
+fn print_placement(g: &graph::CheckedGraph) {
+    let mut by_host: std::collections::BTreeMap<&str, Vec<&str>> = Default::default();
+    for (id, n) in &g.nodes {
+        by_host
+            .entry(n.host.as_str())
+            .or_default()
+            .push(id.as_str());
+    }
+    if by_host.len() < 2 {
+        return;
+    }
+    for (h, nodes) in &by_host {
+        let bridge = g.spec.hosts.get(*h).map(|s| &s.bridge);
+        let how = match bridge {
+            Some(b) if !b.is_discovery() => {
+                let mut parts = Vec::new();
+                if !b.listen.is_empty() {
+                    parts.push(format!("listens on {}", b.listen.join(", ")));
+                }
+                if !b.connect.is_empty() {
+                    parts.push(format!("connects to {}", b.connect.join(", ")));
+                }
+                parts.join("; ")
+            }
+            _ => "LAN discovery".to_owned(),
+        };
+        println!("  host {h}: {} (bridge: {how})", nodes.join(", "));
+    }
+    for c in dexflow_runtime::crossing::crossings(g) {
+        let to: Vec<&str> = c.to.iter().map(String::as_str).collect();
+        println!(
+            "  crossing: {} ({}) {} -> {}, {}",
+            c.stream,
+            c.type_name,
+            c.from,
+            to.join(", "),
+            c.qos.label()
+        );
     }
 }
 

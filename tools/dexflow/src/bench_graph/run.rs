@@ -632,6 +632,7 @@ pub fn run(mut o: Options) -> Result<Report> {
         exclude: Default::default(),
         bench: true,
         watch: false,
+        endpoints: None,
     };
     let (g2, opts2) = (g.clone(), run_opts);
     let supervisor = std::thread::spawn(move || supervisor::run(&g2, &opts2));
