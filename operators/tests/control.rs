@@ -38,6 +38,7 @@ use serde_json::json;
 enum Sample {
     State(Box<RobotState>),
     Chunk(Box<ActionChunk>),
+    Human(Box<RobotCommand>),
 }
 
 #[derive(Default)]
@@ -57,6 +58,7 @@ struct Empty {}
 struct Feed {
     state: Output<RobotState>,
     actions: Output<ActionChunk>,
+    human: Output<RobotCommand>,
 }
 impl Operator for Feed {
     const KIND: &'static str = "t.feed";
@@ -66,6 +68,7 @@ impl Operator for Feed {
         Ok(Self {
             state: p.output("state"),
             actions: p.output("actions"),
+            human: p.output("human"),
         })
     }
     fn step(&mut self, ctx: &mut Ctx<'_>) -> Result<Step, StepError> {
@@ -73,6 +76,7 @@ impl Operator for Feed {
             match s {
                 Sample::State(m) => ctx.send(&self.state, &*m)?,
                 Sample::Chunk(m) => ctx.send(&self.actions, &*m)?,
+                Sample::Human(m) => ctx.send(&self.human, &*m)?,
             }
         }
         Ok(Step::Continue)
@@ -124,6 +128,11 @@ struct Rig {
 }
 
 fn rig(name: &str, config: serde_json::Value) -> Rig {
+    rig_with(name, config, false)
+}
+
+/// The rig, with the controller's `human` input connected to the feed when `human`.
+fn rig_with(name: &str, config: serde_json::Value, human: bool) -> Rig {
     let cfg = iox_config("dfct", name);
     let s = |n: &str, o: &str| format!("dexflow/{name}/{n}/{o}");
     let feed = Host::launch(
@@ -134,22 +143,27 @@ fn rig(name: &str, config: serde_json::Value) -> Rig {
             &[
                 ("state", s("feed", "state")),
                 ("actions", s("feed", "actions")),
+                ("human", s("feed", "human")),
             ],
             serde_json::Value::Null,
         ),
         &cfg,
     )
     .unwrap();
+    let mut inputs = vec![
+        ("state", s("feed", "state")),
+        ("actions", s("feed", "actions")),
+    ];
+    if human {
+        inputs.push(("human", s("feed", "human")));
+    }
     let node = Host::launch(
         NodeLaunch {
             rate_hz: Some(20.0),
             ..launch(
                 name,
                 "control",
-                &[
-                    ("state", s("feed", "state")),
-                    ("actions", s("feed", "actions")),
-                ],
+                &inputs,
                 &[
                     ("command", s("control", "command")),
                     ("request", s("control", "request")),
@@ -470,6 +484,73 @@ fn speed(a: &RobotCommand, b: &RobotCommand) -> f64 {
         .flat_map(|s| (0..DOF).map(move |j| (s, j)))
         .map(|(s, j)| (qa[s][j] - qb[s][j]).abs() / 0.05)
         .fold(0.0, f64::max)
+}
+
+fn queue_human(capture: u64) {
+    let mut c = RobotCommand::zeroed();
+    c.header.capture_ns = capture;
+    c.mode = command_mode::TRACK;
+    QUEUE.with(|q| q.borrow_mut().push_back(Sample::Human(Box::new(c))));
+}
+
+#[test]
+fn a_lost_human_holds_the_robot_and_its_return_resumes() {
+    let mut r = rig_with(
+        "human",
+        json!({ "max_state_age_ms": 150, "max_plan_age_ms": 2000, "max_human_age_ms": 150 }),
+        true,
+    );
+    let q = ready();
+    let rows = [r.row(&moved(0.8, 0.6))];
+    // No human sample yet: held, with a good state and plan.
+    for k in 0..3 {
+        r.queue_state(&q, at(k));
+        if k == 0 {
+            queue_chunk(chunk(&rows, 1, at(0)));
+        }
+        let (c, _) = r.tick(at(k));
+        assert_eq!(c.mode, command_mode::HOLD, "tick {k}");
+        assert_eq!(r.holding(), Some(HoldReason::HumanLost), "tick {k}");
+    }
+    // The human present: tracking.
+    let mut prev = None;
+    for k in 3..8 {
+        r.queue_state(&q, at(k));
+        queue_human(at(k));
+        let (c, _) = r.tick(at(k));
+        assert_eq!(c.mode, command_mode::TRACK, "tick {k}: {:?}", r.holding());
+        prev = Some(c);
+    }
+    // The human silent: its last sample (tick 7) is used while at most 150 ms old (ticks 8-10),
+    // then the robot holds, with a stop within the limits.
+    let before = r.node.rejected("hold_human_lost");
+    for k in 8..20 {
+        let q_now = Rig::follow(prev.as_ref().unwrap());
+        r.queue_state(&q_now, at(k));
+        let (c, _) = r.tick(at(k));
+        r.check_command(&c, prev.as_ref(), &format!("tick {k}"));
+        if k <= 10 {
+            assert_eq!(c.mode, command_mode::TRACK, "tick {k}");
+        } else {
+            assert_eq!(c.mode, command_mode::HOLD, "tick {k}");
+            assert_eq!(r.holding(), Some(HoldReason::HumanLost), "tick {k}");
+        }
+        prev = Some(c);
+    }
+    assert_eq!(r.node.rejected("hold_human_lost") - before, 9);
+    // A stamp from the future is no better.
+    let q_now = Rig::follow(prev.as_ref().unwrap());
+    r.queue_state(&q_now, at(20));
+    queue_human(at(20) + 1_000 * MS);
+    let (c, _) = r.tick(at(20));
+    assert_eq!(c.mode, command_mode::HOLD);
+    // The human back: tracking resumes from the measured state.
+    let q_now = Rig::follow(&c);
+    r.queue_state(&q_now, at(21));
+    queue_human(at(21));
+    let (c2, _) = r.tick(at(21));
+    assert_eq!(c2.mode, command_mode::TRACK, "{:?}", r.holding());
+    r.check_command(&c2, Some(&c), "resumed");
 }
 
 #[test]

@@ -27,9 +27,16 @@ pub fn bin_dir() -> PathBuf {
         .to_path_buf()
 }
 
-/// A workspace binary, built first if needed (`cargo test` builds only the tested package's).
+/// A workspace binary, built first if needed (`cargo test` builds only the tested package's),
+/// once per test process: a cargo run checks the whole workspace, and tests call this around
+/// commands sent to a running graph, whose timing it must not disturb.
 pub fn binary(package: &str, bin: &str) -> PathBuf {
+    static BUILT: std::sync::Mutex<Vec<String>> = std::sync::Mutex::new(Vec::new());
     let path = bin_dir().join(bin);
+    let mut built = BUILT.lock().unwrap_or_else(|e| e.into_inner());
+    if built.iter().any(|b| b == bin) && path.exists() {
+        return path;
+    }
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     // Always ask cargo: it is a no-op when fresh and rebuilds a stale binary. `--workspace`, not
     // `-p`: features are resolved for the packages selected, and one package alone resolves
@@ -45,6 +52,7 @@ pub fn binary(package: &str, bin: &str) -> PathBuf {
         "cargo build --workspace --bin {bin} (package {package}) failed"
     );
     assert!(path.exists(), "{} missing after the build", path.display());
+    built.push(bin.to_owned());
     path
 }
 

@@ -584,16 +584,16 @@ fn the_correction_graph_runs_on_two_hosts_and_holds_the_robot_while_the_link_is_
             _ => unreachable!(),
         })
         .collect();
-    let last_before = *human_times
-        .iter()
-        .filter(|t| **t < cut_at)
-        .max()
-        .expect("human samples before the cut");
-    let first_after = *human_times
-        .iter()
-        .filter(|t| **t > last_before)
-        .min()
-        .expect("human samples after the cut");
+    // The cut is the longest silence of the human's stream (a lease, 2 s, at least).
+    let (last_before, first_after) = human_times
+        .windows(2)
+        .map(|w| (w[0], w[1]))
+        .max_by_key(|(a, b)| b.saturating_sub(*a))
+        .expect("human samples");
+    assert!(
+        last_before < restore_at && first_after > cut_at,
+        "the longest silence of the human's stream is not the cut"
+    );
     let in_cut: Vec<&(u64, u32)> = commands
         .iter()
         .filter(|(t, _)| *t > last_before + MAX_HUMAN_AGE_NS && *t < first_after)
