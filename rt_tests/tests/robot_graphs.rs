@@ -35,6 +35,15 @@ fn out(test: &str) -> PathBuf {
     d.join("run.mcap")
 }
 
+/// One test at a time: each runs a whole robot-side graph (the policy, the 20 Hz controller, the
+/// 100 Hz robot, a recorder) on the machine's two cores, and the checks include the loop's timing
+/// rules (one query in flight, re-asked after `request_timeout_ms`).
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// Runs `graph` for `secs` seconds, recording; returns the recording and the run's output.
 fn run(test: &str, graph: &str, secs: u32) -> (Recording, String) {
     let p = prefix(test);
@@ -240,6 +249,17 @@ fn check_loop(r: &Recording, actions: &str, corrected: bool) -> (usize, usize) {
         for side in 0..2 {
             let a = side_joints(&w[0].arms[side].joints, &w[0].hands[side]);
             let b = side_joints(&w[1].arms[side].joints, &w[1].hands[side]);
+            // A HOLD sent before the first robot state names no joints (`use_joints` 0): the
+            // robot holds where it is.
+            if w[1].arms[side].use_joints == 0 {
+                assert_eq!(
+                    w[1].mode,
+                    command_mode::HOLD,
+                    "command {}: no joints",
+                    k + 1
+                );
+                continue;
+            }
             limits[side]
                 .check("command", &b, true)
                 .unwrap_or_else(|e| panic!("command {}: {e}", k + 1));
@@ -284,6 +304,7 @@ fn check_loop(r: &Recording, actions: &str, corrected: bool) -> (usize, usize) {
 
 #[test]
 fn the_rollout_graph_runs_closed_loop_on_the_simulated_robot() {
+    let _one = serial();
     let (r, text) = run("rollout", "graphs/dexcap_rollout.yaml", 12);
     let (requests, answers) = check_loop(&r, "policy/actions", false);
     assert!(
@@ -305,6 +326,7 @@ fn the_rollout_graph_runs_closed_loop_on_the_simulated_robot() {
 
 #[test]
 fn the_correction_graph_switches_to_teleoperation_and_back() {
+    let _one = serial();
     let (r, text) = run("correction", "graphs/dexcap_correction.yaml", 12);
     check_loop(&r, "correction/actions", true);
     let events: Vec<CorrectionEvent> = r.samples["correction/events"]
@@ -402,6 +424,7 @@ fn missing_ticks(stamps: &[u64], period_ns: u64, from: u64, to: u64) -> Vec<u64>
 
 #[test]
 fn the_policy_is_swapped_to_another_model_directory_during_a_rollout() {
+    let _one = serial();
     let p = prefix("policyswap");
     let file = out("policyswap");
     let dir = file.parent().unwrap().to_path_buf();
