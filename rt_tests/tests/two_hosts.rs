@@ -19,7 +19,7 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use dexflow_operators::Builtins;
@@ -158,56 +158,28 @@ fn signal_bridge(prefix: &str, sig: i32) {
     unsafe { libc::kill(*pid as libc::pid_t, sig) };
 }
 
-/// One host's `dexflow run`, interrupted and reaped when dropped.
-struct HostRun {
-    child: Option<Child>,
-}
-
-impl HostRun {
-    fn start(link: &Link, graph: &Path, host: &str, prefix: &str, record: &Path) -> HostRun {
-        let (listen, connect) = link.endpoints();
-        let mut c = link.command(host);
-        c.arg("run")
-            .arg(graph)
-            .args(["--host", host, "--summary", "--record"])
-            .arg(record)
-            .args(match host {
-                "nuc" => ["--listen", listen.as_str()],
-                _ => ["--connect", connect.as_str()],
-            })
-            .current_dir(workspace())
-            .env("DEXFLOW_IOX_PREFIX", prefix)
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped());
-        HostRun {
-            child: Some(c.spawn().expect("start dexflow run --host")),
-        }
-    }
-
-    fn stop(mut self) -> Output {
-        let child = self.child.take().expect("running");
-        // SAFETY: signalling our own child (`ip netns exec` execs dexflow in place).
-        unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
-        wait_output(child, Duration::from_secs(60))
-    }
-}
-
-impl Drop for HostRun {
-    fn drop(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            // SAFETY: as above.
-            unsafe { libc::kill(c.id() as libc::pid_t, libc::SIGINT) };
-            let start = Instant::now();
-            while start.elapsed() < Duration::from_secs(20) {
-                if c.try_wait().ok().flatten().is_some() {
-                    return;
-                }
-                std::thread::sleep(Duration::from_millis(50));
-            }
-            let _ = c.kill();
-            let _ = c.wait();
-        }
+/// One host's `dexflow run` (inside its namespace when there is one), as a [`Running`]: stopped
+/// with SIGINT and reaped when dropped (`ip netns exec` execs dexflow in place, so the child is
+/// dexflow itself).
+fn start_host(link: &Link, graph: &Path, host: &str, prefix: &str, record: &Path) -> Running {
+    let (listen, connect) = link.endpoints();
+    let mut c = link.command(host);
+    c.arg("run")
+        .arg(graph)
+        .args(["--host", host, "--summary", "--record"])
+        .arg(record)
+        .args(match host {
+            "nuc" => ["--listen", listen.as_str()],
+            _ => ["--connect", connect.as_str()],
+        })
+        .current_dir(workspace())
+        .env("DEXFLOW_IOX_PREFIX", prefix)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    Running {
+        child: Some(c.spawn().expect("start dexflow run --host")),
+        prefix: prefix.to_owned(),
     }
 }
 
@@ -361,8 +333,8 @@ fn the_correction_graph_runs_on_two_hosts_and_holds_the_robot_while_the_link_is_
     .unwrap();
 
     let mut watch = Watch::open(&graph, &nuc_prefix, &ws_prefix);
-    let ws = HostRun::start(&link, &graph, "workstation", &ws_prefix, &record);
-    let nuc = HostRun::start(&link, &graph, "nuc", &nuc_prefix, &record);
+    let ws = start_host(&link, &graph, "workstation", &ws_prefix, &record);
+    let nuc = start_host(&link, &graph, "nuc", &nuc_prefix, &record);
 
     // Running: the robot tracks (the human's stream crossed and the policy answered), and the
     // pedal's first press crossed.
@@ -419,8 +391,8 @@ fn the_correction_graph_runs_on_two_hosts_and_holds_the_robot_while_the_link_is_
     });
     drop(watch);
 
-    let nuc_out = nuc.stop();
-    let ws_out = ws.stop();
+    let nuc_out = nuc.interrupt(Duration::from_secs(60));
+    let ws_out = ws.interrupt(Duration::from_secs(60));
     let (nuc_text, ws_text) = (text(&nuc_out), text(&ws_out));
     std::fs::write(dir.join("nuc.log"), &nuc_text).unwrap();
     std::fs::write(dir.join("workstation.log"), &ws_text).unwrap();

@@ -709,7 +709,8 @@ fn send_stream(
         .express(express)
         .wait()
         .map_err(|e| format!("Zenoh publisher: {e}"))?;
-    let type_name = kind.type_name().into_bytes();
+    // The attachment, built once: a clone shares its bytes.
+    let type_name = zenoh::bytes::ZBytes::from(kind.type_name().into_bytes());
     let mut buf = Vec::new();
     while !shared.stop.load(Ordering::Relaxed) {
         let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
@@ -790,6 +791,8 @@ fn receive_stream(
     port.relay_publish_stamps();
     let key = stream_key(&shared.graph, stream);
     let want_type = kind.type_name();
+    // The fixed part with its stamps mapped, reused from sample to sample.
+    let mut mapped: Vec<u8> = Vec::new();
     let mut forward = |sample: zenoh::sample::Sample| {
         let type_ok = sample
             .attachment()
@@ -858,7 +861,8 @@ fn receive_stream(
             counters.duplicates.fetch_add(1, Ordering::Relaxed);
             return;
         }
-        let mut mapped = fixed.to_vec();
+        mapped.clear();
+        mapped.extend_from_slice(fixed);
         shm::map_stamps(kind, &mut mapped, &|s| estimate.to_local(s));
         if let Err(e) = shm::publish_bytes(&mut *port, kind, &mapped, elements, &mut |_| {}) {
             let n = counters.failures.fetch_add(1, Ordering::Relaxed) + 1;
